@@ -1,0 +1,1 @@
+"""The bag harness: datasets packed into rosbag2 MCAP files, replayed through the node, scored."""

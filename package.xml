@@ -1,0 +1,34 @@
+<?xml version="1.0"?>
+<?xml-model href="http://download.ros.org/schema/package_format3.xsd" schematypens="http://www.w3.org/2001/XMLSchema"?>
+<package format="3">
+  <name>threedoi_ros</name>
+  <version>0.1.0</version>
+  <description>
+    3D object interaction from a single image (3DOI, Qian and Fouhey, ICCV 2023) for ROS 2:
+    for a query pixel, whether the object there is movable, its mask and box, rigidity,
+    articulation and rotation axis, the action to take, an affordance heatmap and depth.
+  </description>
+  <maintainer email="threedoi-ros@example.com">threedoi_ros developers</maintainer>
+  <license>MIT</license>
+
+  <exec_depend>rclpy</exec_depend>
+  <exec_depend>sensor_msgs</exec_depend>
+  <exec_depend>geometry_msgs</exec_depend>
+  <exec_depend>visualization_msgs</exec_depend>
+  <exec_depend>std_msgs</exec_depend>
+  <exec_depend>diagnostic_msgs</exec_depend>
+  <exec_depend>lifecycle_msgs</exec_depend>
+  <exec_depend>ament_index_python</exec_depend>
+  <exec_depend>python3-torch</exec_depend>
+  <exec_depend>python3-numpy</exec_depend>
+  <exec_depend>python3-opencv</exec_depend>
+  <exec_depend>python3-yaml</exec_depend>
+  <!-- safetensors, rosbags and mcap have no rosdep keys: `pip install -r requirements.txt`
+       installs them (with the versions this package is tested with). -->
+
+  <test_depend>python3-pytest</test_depend>
+
+  <export>
+    <build_type>ament_python</build_type>
+  </export>
+</package>

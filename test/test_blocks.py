@@ -1,0 +1,186 @@
+"""Each block of the pipeline against hand-computed values or independent arithmetic."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+import reference as ref
+from threedoi_ros.axis import decode_axis, encode_axis
+from threedoi_ros.network.image_encoder import relative_position_table, window_partition, window_unpartition
+from threedoi_ros.network.prompt_encoder import PromptEncoder
+from threedoi_ros.postprocess import box_from_mask, low_res_to_model_frame, resize_maps
+from threedoi_ros.preprocess import image_to_input, points_to_model
+from threedoi_ros.properties import ARTICULATION, Classification
+
+
+def _prompt_encoder_with_known_matrix() -> PromptEncoder:
+    enc = PromptEncoder(256, (64, 64), (1024, 1024))
+    with torch.no_grad():
+        g = torch.zeros(2, 128)
+        g[0, 0] = 1.0  # feature 0 sees x only
+        g[1, 1] = 1.0  # feature 1 sees y only
+        g[0, 2], g[1, 2] = 0.25, 0.5
+        enc.pe_layer.positional_encoding_gaussian_matrix.copy_(g)
+        enc.point_embeddings[1].weight.zero_()
+        enc.not_a_point_embed.weight.fill_(7.0)
+    return enc
+
+
+def test_fourier_point_encoding_by_hand():
+    enc = _prompt_encoder_with_known_matrix()
+    # Pixel (511, 255) -> centre (511.5, 255.5) -> /1024 -> (0.4995117, 0.2495117) -> 2c - 1.
+    with torch.no_grad():
+        out = enc.embed_points(torch.tensor([[511.0, 255.0]]))[0]
+    u, v = 2 * 511.5 / 1024 - 1, 2 * 255.5 / 1024 - 1
+    expected = [2 * math.pi * u, 2 * math.pi * v, 2 * math.pi * (0.25 * u + 0.5 * v)]
+    np.testing.assert_allclose(out[0, :3].numpy(), np.sin(expected), atol=1e-5)
+    np.testing.assert_allclose(out[0, 128:131].numpy(), np.cos(expected), atol=1e-5)
+    assert torch.all(out[0, 3:128] == 0) and torch.all(out[0, 131:] == 1)  # zero frequency: sin 0, cos 0
+    assert torch.all(out[1] == 7.0)  # the padding point is replaced by not_a_point_embed
+
+
+def test_dense_positional_encoding_uses_cell_centres():
+    enc = _prompt_encoder_with_known_matrix()
+    with torch.no_grad():
+        pe = enc.dense_pe()[0]  # (256, 64, 64)
+    for row, col in [(0, 0), (10, 63), (63, 5)]:
+        u, v = 2 * (col + 0.5) / 64 - 1, 2 * (row + 0.5) / 64 - 1
+        assert pe[0, row, col].item() == pytest.approx(math.sin(2 * math.pi * u), abs=1e-5)
+        assert pe[129, row, col].item() == pytest.approx(math.cos(2 * math.pi * v), abs=1e-5)
+
+
+def test_relative_position_table_indexes_offsets():
+    rel = torch.arange(27, dtype=torch.float32)[:, None].repeat(1, 4)  # row i holds value i
+    table = relative_position_table(14, rel)
+    assert table.shape == (14, 14, 4)
+    assert table[0, 0, 0] == 13 and table[13, 0, 0] == 26 and table[0, 13, 0] == 0 and table[5, 7, 0] == 11
+    with pytest.raises(ValueError, match="27 rows, expected 127"):
+        relative_position_table(64, rel)
+
+
+def test_window_partition_pads_with_zeros_and_round_trips():
+    x = torch.randn(1, 64, 64, 3)
+    windows, padded = window_partition(x, 14)
+    assert padded == (70, 70) and windows.shape == (25, 14, 14, 3)
+    assert torch.all(windows[4, :, 8:] == 0)  # last window of the first row: columns 64..69 are padding
+    assert torch.all(windows[20, 8:] == 0)
+    assert torch.equal(window_unpartition(windows, 14, padded, (64, 64)), x)
+
+
+@pytest.mark.parametrize(
+    "params,center,expected",
+    [
+        # vertical line x = 0.3 about the centre (0.5, 0.5): t = 0, r = -0.2
+        ((0.0, 1.0, -0.2), (0.5, 0.5), (0.3, 0.0, 0.3, 1.0)),
+        # horizontal line y = 0.6: t = pi/2, 2t = pi -> (sin, cos) = (0, -1), r = 0.1
+        ((0.0, -1.0, 0.1), (0.5, 0.5), (0.0, 0.6, 1.0, 0.6)),
+        # the diagonal through (0, 0) and (1, 1): t = 3pi/4, 2t = 3pi/2 -> (-1, 0), r = 0
+        ((-1.0, 0.0, 0.0), (0.5, 0.5), (0.0, 0.0, 1.0, 1.0)),
+        # unnormalised head output: only the direction of (a, b) matters, r is divided by the norm
+        ((0.0, 3.0, -0.6), (0.5, 0.5), (0.3, 0.0, 0.3, 1.0)),
+        # centre of an off-centre box (0.25, 0.75): vertical line through x = 0.25 + 0.1
+        ((0.0, 1.0, 0.1), (0.25, 0.75), (0.35, 0.0, 0.35, 1.0)),
+    ],
+)
+def test_axis_decode_known_lines(params, center, expected):
+    seg = decode_axis(np.array([params]), np.array([center]))[0]
+    got = sorted([(seg[0], seg[1]), (seg[2], seg[3])], key=lambda p: (round(p[0], 3), p[1]))
+    want = sorted([(expected[0], expected[1]), (expected[2], expected[3])], key=lambda p: (round(p[0], 3), p[1]))
+    np.testing.assert_allclose(np.array(got), np.array(want), atol=1e-4)
+    assert seg[0] <= seg[2]
+
+
+def test_axis_offset_is_clamped():
+    # r = 5 is clamped to sqrt(2)/2: the vertical line x = 0.5 + 0.7071 leaves the unit square,
+    # so the authors' fallback (0, y at x=0), (x at y=0, 0) is returned.
+    seg = decode_axis(np.array([[0.0, 1.0, 5.0]]), np.array([[0.5, 0.5]]))[0]
+    assert seg[2] == pytest.approx(0.5 + math.sqrt(2) / 2, abs=1e-4) and seg[3] == 0.0
+
+
+def test_axis_encode_decode_round_trip():
+    rng = np.random.default_rng(0)
+    for _ in range(200):
+        center = rng.uniform(0.2, 0.8, size=2)
+        # a random line through a random point of the box, as border-to-border segment
+        angle = rng.uniform(0, math.pi)
+        through = center + rng.uniform(-0.15, 0.15, size=2)
+        direction = np.array([math.cos(angle), math.sin(angle)])
+        line = decode_axis(encode_axis(np.concatenate([through - 0.05 * direction, through + 0.05 * direction])[None], center[None]), center[None])[0]
+        again = decode_axis(encode_axis(line[None], center[None]), center[None])[0]
+        np.testing.assert_allclose(again, line, atol=2e-4)
+        # the decoded segment lies on the original line: cross product with the direction is ~0
+        for p in (line[:2], line[2:]):
+            offset = p - through
+            assert abs(offset[0] * direction[1] - offset[1] * direction[0]) < 2e-4
+
+
+def test_axis_encode_matches_formula():
+    # Segment from (0.3, 0) to (0.3, 1) about (0.5, 0.5): shifted (-0.2,-0.5,-0.2,0.5);
+    # cos t = y1 - y2 = -1, sin t = x2 - x1 = 0, r = x2*y1 - x1*y2 = 0.2 -> t ~ pi, 2t ~ 2pi.
+    sin2t, cos2t, r = encode_axis(np.array([[0.3, 0.0, 0.3, 1.0]]), np.array([[0.5, 0.5]]))[0]
+    assert sin2t == pytest.approx(0.0, abs=1e-4) and cos2t == pytest.approx(1.0, abs=1e-6)
+    assert r == pytest.approx(0.2, abs=1e-4)
+
+
+def test_box_from_mask_by_hand():
+    mask = np.zeros((768, 1024), bool)
+    mask[100:201, 300:513] = True  # rows 100..200, cols 300..512 inclusive
+    np.testing.assert_allclose(box_from_mask(mask), [300 / 1024, 100 / 768, 512 / 1024, 200 / 768], rtol=1e-6)
+    np.testing.assert_allclose(box_from_mask(np.zeros((768, 1024), bool)), [0, 0, 1023 / 1024, 767 / 768], rtol=1e-6)
+
+
+@pytest.mark.parametrize("size", [(768, 1024), (192, 256)])
+def test_crop_and_resize_matches_independent_bilinear(size):
+    low = np.random.default_rng(1).normal(size=(2, 256, 256))
+    got = low_res_to_model_frame(torch.from_numpy(low).float(), size).numpy()
+    expected = np.stack([ref.to_model_frame(m, size) for m in low])
+    np.testing.assert_allclose(got, expected, atol=1e-5)
+
+
+def test_crop_keeps_only_the_unpadded_rows():
+    # Rows 192..255 of the low-res map cover the zero padding; changing them must not change the
+    # model frame except in the last rows that bilinear interpolation mixes in.
+    low = torch.zeros(1, 256, 256)
+    changed = low.clone()
+    changed[:, 193:] = 100.0
+    a = low_res_to_model_frame(low, (768, 1024))
+    b = low_res_to_model_frame(changed, (768, 1024))
+    assert torch.equal(a[:, :766], b[:, :766])
+
+
+def test_resize_maps_identity_and_shape():
+    maps = np.random.default_rng(2).normal(size=(3, 768, 1024)).astype(np.float32)
+    assert resize_maps(maps, (768, 1024)) is maps
+    assert resize_maps(maps, (720, 1280)).shape == (3, 720, 1280)
+
+
+def test_preprocess_matches_reference(photos):
+    rgb = photos["AR_0Mi_dDnmF2Y_6_2610_15.jpg"]
+    got = image_to_input(rgb, torch.device("cpu"))[0].numpy()
+    np.testing.assert_allclose(got, ref.preprocess(rgb), atol=1e-5)
+    assert np.all(got[:, 768:] == 0)
+
+
+def test_preprocess_does_not_resample_model_sized_images():
+    rgb = np.random.default_rng(3).integers(0, 256, size=(768, 1024, 3), dtype=np.uint8)
+    got = image_to_input(rgb, torch.device("cpu"))[0, :, :768].numpy()
+    expected = (rgb.transpose(2, 0, 1) / 255.0 - np.array([0.485, 0.456, 0.406])[:, None, None]) / np.array([0.229, 0.224, 0.225])[:, None, None]
+    np.testing.assert_allclose(got, expected, atol=1e-6)
+
+
+def test_points_are_scaled_and_truncated_to_model_pixels():
+    pts = np.array([[640.0, 360.0], [1.9, 0.0], [1279.9, 719.9]])
+    np.testing.assert_array_equal(points_to_model(pts, (720, 1280)), [[512, 384], [1, 0], [1023, 767]])
+    # the authors' rule int(x_norm * 1024) for an annotated normalised point
+    np.testing.assert_array_equal(points_to_model(np.array([[0.3337 * 500, 0.81 * 400]]), (400, 500)), [[int(0.3337 * 1024), int(0.81 * 768)]])
+
+
+def test_classification_label_and_probs():
+    c = Classification(ARTICULATION, np.array([0.0, 2.0, 1.0], dtype=np.float32))
+    assert c.label == "rotation" and c.index == 1
+    assert sum(c.probs.values()) == pytest.approx(1.0)
+    assert c.probs["rotation"] == pytest.approx(math.exp(2) / (1 + math.exp(2) + math.exp(1)))

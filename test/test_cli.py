@@ -1,0 +1,92 @@
+"""`threedoi predict` and `make-test-checkpoint` end to end, as a user runs them."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from threedoi_ros.files import sha256_file
+
+from conftest import PHOTOS
+
+THREEDOI = str(Path(sys.executable).parent / "threedoi")
+PHOTO = next(p for p in PHOTOS if p.name.startswith("AR_0Mi"))  # 1280 x 720
+
+
+def run(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([THREEDOI, *args], capture_output=True, text=True, timeout=300)
+
+
+def test_make_test_checkpoint_cli(tmp_path):
+    a = run("make-test-checkpoint", str(tmp_path / "a.pth"), "--tiny", "--seed", "2")
+    b = run("make-test-checkpoint", str(tmp_path / "b.pth"), "--tiny", "--seed", "2")
+    assert a.returncode == b.returncode == 0
+    assert sha256_file(tmp_path / "a.pth") == sha256_file(tmp_path / "b.pth")
+    assert sha256_file(tmp_path / "a.pth") in a.stdout
+    assert list(tmp_path.iterdir()) and not [p for p in tmp_path.iterdir() if ".part" in p.name]
+
+
+def test_predict_writes_result_overlay_and_arrays(tmp_path, tiny_checkpoint):
+    out = tmp_path / "out"
+    proc = run("predict", str(PHOTO), "--point", "640,360", "--point", "100.5,600", "--checkpoint", str(tiny_checkpoint), "--out", str(out), "--save-arrays")
+    assert proc.returncode == 0, proc.stderr
+    doc = json.loads((out / "result.json").read_text())
+    assert doc["schema"] == "threedoi_ros/predict" and doc["version"] == 1
+    assert doc["image"] == {"path": str(PHOTO), "width": 1280, "height": 720}
+    assert doc["checkpoint"]["sha256"] == sha256_file(tiny_checkpoint)
+    assert [q["point"] for q in doc["queries"]] == [[640.0, 360.0], [100.5, 600.0]]
+    for q in doc["queries"]:
+        for head in ("movable", "rigid", "articulation", "action"):
+            assert q[head]["label"] in q[head]["probs"]
+            assert sum(q[head]["probs"].values()) == pytest.approx(1.0, abs=1e-5)
+        assert len(q["box"]) == 4 and len(q["affordance_peak"]) == 2 and q["mask_area"] >= 0
+        assert (q["axis_segment"] is None) == (q["articulation"]["label"] != "rotation")
+
+    overlay = cv2.imread(str(out / "overlay.png"))
+    assert overlay.shape == (720, 1280, 3)
+    assert not np.array_equal(overlay, cv2.imread(str(PHOTO)))
+
+    arrays = np.load(out / "arrays.npz")
+    shapes = {k: arrays[k].shape for k in arrays.files}
+    assert shapes == {
+        "masks": (2, 720, 1280), "mask_logits": (2, 720, 1280), "affordance": (2, 192, 256), "depth": (768, 1024),
+        "movable_logits": (2, 3), "rigid_logits": (2, 2), "articulation_logits": (2, 3), "action_logits": (2, 3),
+        "axis_params": (2, 3), "boxes": (2, 4), "axis_segments": (2, 4),
+    }
+    assert arrays["masks"].dtype == bool
+    assert all(arrays[k].dtype == np.float32 for k in arrays.files if k != "masks")
+    assert [int(m.sum()) for m in arrays["masks"]] == [q["mask_area"] for q in doc["queries"]]
+    np.testing.assert_allclose(arrays["boxes"], [q["box"] for q in doc["queries"]], atol=0.01)
+
+
+@pytest.mark.parametrize(
+    "args,needle",
+    [
+        (["predict", "missing.jpg", "--point", "1,1"], "no such image file"),
+        (["predict", str(PHOTO), "--point", "5000,1"], "outside the 1280x720 image"),
+        (["predict", str(PHOTO), "--point", "nan,1"], "not finite"),
+        (["predict", str(Path(__file__)), "--point", "1,1"], "not a readable image"),
+    ],
+)
+def test_predict_bad_input_exits_1_with_one_line(tmp_path, tiny_checkpoint, args, needle):
+    proc = run(*args, "--checkpoint", str(tiny_checkpoint), "--out", str(tmp_path / "o"))
+    assert proc.returncode == 1
+    assert proc.stderr.count("\n") == 1 and needle in proc.stderr and "Traceback" not in proc.stderr
+    assert not (tmp_path / "o").exists()
+
+
+def test_predict_usage_errors_exit_2(tmp_path, tiny_checkpoint):
+    proc = run("predict", str(PHOTO), "--point", "1;1", "--checkpoint", str(tiny_checkpoint), "--out", str(tmp_path))
+    assert proc.returncode == 2 and "expected X,Y" in proc.stderr
+    assert run("predict", str(PHOTO), "--checkpoint", str(tiny_checkpoint), "--out", str(tmp_path)).returncode == 2
+
+
+def test_module_entry_point_matches_console_script():
+    proc = subprocess.run([sys.executable, "-m", "threedoi_ros.cli", "--help"], capture_output=True, text=True)
+    assert proc.returncode == 0 and "predict" in proc.stdout and "fetch-weights" in proc.stdout

@@ -1,0 +1,81 @@
+"""The rotation axis as a 2D line: the head's (sin 2t, cos 2t, r) and border-to-border segments.
+
+Coordinates are normalised (x / 1024, y / 768). The line, relative to a centre (cx, cy) (the
+centre of the predicted box), is (x - cx) cos t + (y - cy) sin t = r. Both conversions follow the
+authors' `axis_ops` so that decoded axes and EA-scores match theirs.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+EPS = 1e-5
+MAX_OFFSET = np.sqrt(2) / 2
+
+
+def _normalise(sin: np.ndarray, cos: np.ndarray, r: np.ndarray, fold: bool) -> tuple[np.ndarray, np.ndarray]:
+    """Angle of the vector (sin, cos) after the authors' +1e-5 shift and unit normalisation, and
+    r divided by the same norm.
+
+    `fold` maps the angle into [0, pi) (negating r when it moves by pi); otherwise into [0, 2 pi).
+    """
+    sin = sin + EPS
+    cos = cos + EPS
+    norm = np.sqrt(sin**2 + cos**2)
+    angle = np.arctan2(sin / norm, cos / norm)
+    r = r / norm
+    negative = angle < 0
+    if fold:
+        r = np.where(negative, -r, r)
+        angle = np.where(negative, angle + np.pi, angle)
+    else:
+        angle = np.where(negative, angle + 2 * np.pi, angle)
+    return angle, r
+
+
+def decode_axis(params: np.ndarray, centers: np.ndarray) -> np.ndarray:
+    """(N, 3) head outputs and (N, 2) centres -> (N, 4) segments x1, y1, x2, y2 with x1 <= x2.
+
+    The segment joins the two points where the line leaves the unit square, found by testing
+    x = 0, x = 1, then y = 0, y = 1; if fewer than two are found the authors' fallback
+    (0, y at x=0), (x at y=0, 0) is used.
+    """
+    params = np.asarray(params, dtype=np.float64).reshape(-1, 3)
+    centers = np.asarray(centers, dtype=np.float64).reshape(-1, 2)
+    two_t, r = _normalise(params[:, 0], params[:, 1], params[:, 2], fold=False)
+    t = two_t / 2
+    sin, cos = np.sin(t), np.cos(t)
+    r = np.clip(r, -MAX_OFFSET, MAX_OFFSET)
+    cx, cy = centers[:, 0], centers[:, 1]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        y_at_x0 = (r - cos * (0.0 - cx)) / sin + cy
+        y_at_x1 = (r - cos * (1.0 - cx)) / sin + cy
+        x_at_y0 = (r - sin * (0.0 - cy)) / cos + cx
+        x_at_y1 = (r - sin * (1.0 - cy)) / cos + cx
+    segments = np.empty((params.shape[0], 4))
+    for i in range(params.shape[0]):
+        candidates = ((0.0, y_at_x0[i]), (1.0, y_at_x1[i]), (x_at_y0[i], 0.0), (x_at_y1[i], 1.0))
+        found: list[tuple[float, float]] = []
+        for k, (x, y) in enumerate(candidates):
+            value = y if k < 2 else x
+            if (k < 2 or len(found) < 2) and -EPS < value < 1.0 + EPS:
+                found.append((x, y))
+        if len(found) != 2:
+            found = [(0.0, y_at_x0[i]), (x_at_y0[i], 0.0)]
+        found.sort(key=lambda p: p[0])
+        segments[i] = (found[0][0], found[0][1], found[1][0], found[1][1])
+    return segments
+
+
+def encode_axis(segments: np.ndarray, centers: np.ndarray) -> np.ndarray:
+    """(N, 4) segments and (N, 2) centres -> (N, 3) (sin 2t, cos 2t, r), t folded into [0, pi).
+
+    The inverse of `decode_axis` up to the choice of endpoints; used to turn ground-truth axes into
+    the head's parameterisation for scoring.
+    """
+    seg = np.asarray(segments, dtype=np.float64).reshape(-1, 4)
+    centers = np.asarray(centers, dtype=np.float64).reshape(-1, 2)
+    shifted = np.clip(seg - np.concatenate([centers, centers], axis=1), -1.0, 1.0)
+    x1, y1, x2, y2 = shifted.T
+    t, r = _normalise(x2 - x1, y1 - y2, x2 * y1 - x1 * y2, fold=True)
+    return np.stack([np.sin(2 * t), np.cos(2 * t), r], axis=1)

@@ -1,0 +1,177 @@
+"""Reading, checking and writing 3DOI checkpoints.
+
+The authors' file is a `torch.save` of a dict whose "model" entry is the state dict (other entries
+such as "optimizer" are ignored). A bare state dict and `.safetensors` load too. Files are never
+unpickled beyond plain tensors and containers (`weights_only=True`), and the key set and shapes
+must match the network exactly.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import pickle
+import warnings
+import zipfile
+from pathlib import Path
+
+import torch
+from torch import nn
+
+from .files import atomic_path
+from .network.config import CONFIGS, VIT_B, EncoderConfig
+from .network.model import ThreeDOINet
+
+SHOW_NAMES = 3
+
+
+class CheckpointError(ValueError):
+    """A checkpoint that cannot be used; the message is one line naming the file and the reason."""
+
+
+def _first(names: list[str]) -> str:
+    shown = ", ".join(names[:SHOW_NAMES])
+    return shown + (", ..." if len(names) > SHOW_NAMES else "")
+
+
+def _load_torch(path: Path) -> object:
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # protocol notes from the safe unpickler, not for users
+            return torch.load(path, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError as exc:
+        reason = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        if "Weights only load failed" in str(exc):
+            reason = "it needs arbitrary unpickling (code or non-tensor objects), refused for safety"
+        raise CheckpointError(f"{path}: not a loadable checkpoint: {reason}") from None
+    except (RuntimeError, EOFError, zipfile.BadZipFile, OSError, ValueError) as exc:
+        first_line = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        raise CheckpointError(f"{path}: truncated or corrupt checkpoint ({first_line})") from None
+
+
+def _load_safetensors(path: Path) -> dict[str, torch.Tensor]:
+    from safetensors import SafetensorError
+    from safetensors.torch import load_file
+
+    try:
+        return load_file(str(path), device="cpu")
+    except (SafetensorError, OSError, ValueError) as exc:
+        raise CheckpointError(f"{path}: truncated or corrupt safetensors file ({exc})") from None
+
+
+def _is_safetensors(path: Path) -> bool:
+    """Recognise safetensors by content (a little-endian header length, then a JSON object), so
+    that a file is read by what it is, not by its name."""
+    with open(path, "rb") as f:
+        head = f.read(9)
+    if len(head) < 9 or head[8:9] != b"{":
+        return False
+    return int.from_bytes(head[:8], "little") < path.stat().st_size
+
+
+def read_state_dict(path: str | os.PathLike) -> dict[str, torch.Tensor]:
+    """The state dict stored in `path`, or CheckpointError saying why there is none."""
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"{path}: no such checkpoint file")
+    if path.stat().st_size == 0:
+        raise CheckpointError(f"{path}: empty file, not a checkpoint")
+    if _is_safetensors(path):
+        return _load_safetensors(path)
+    obj = _load_torch(path)
+    if isinstance(obj, dict) and isinstance(obj.get("model"), dict):
+        obj = obj["model"]
+    if not isinstance(obj, dict) or not obj:
+        raise CheckpointError(f"{path}: not a checkpoint: expected a state dict or a dict with a 'model' entry")
+    not_tensors = [str(k) for k, v in obj.items() if not isinstance(v, torch.Tensor)]
+    if not_tensors:
+        raise CheckpointError(
+            f"{path}: not a state dict: {len(not_tensors)} entries are not tensors ({_first(not_tensors)}); "
+            "expected a state dict or a dict with a 'model' entry"
+        )
+    return obj
+
+
+def detect_config(state_dict: dict[str, torch.Tensor]) -> EncoderConfig:
+    """ViT-B unless the file is one of our tiny test checkpoints (recognised by its width)."""
+    pos = state_dict.get("image_encoder.pos_embed")
+    for config in CONFIGS.values():
+        if pos is not None and pos.shape[-1] == config.embed_dim:
+            return config
+    return VIT_B
+
+
+def check_state_dict(state_dict: dict[str, torch.Tensor], expected: dict[str, torch.Size], source: str, config: EncoderConfig) -> None:
+    """Raise CheckpointError listing missing, unexpected and mis-shaped keys (first few, with counts)."""
+    missing = [k for k in expected if k not in state_dict]
+    unexpected = [k for k in state_dict if k not in expected]
+    misshaped = [
+        f"{k} {tuple(state_dict[k].shape)} in file, {tuple(expected[k])} expected"
+        for k in expected
+        if k in state_dict and state_dict[k].shape != expected[k]
+    ]
+    problems = [
+        f"{len(names)} {kind} ({_first(names)})"
+        for kind, names in (("missing", missing), ("unexpected", unexpected), ("mis-shaped", misshaped))
+        if names
+    ]
+    if problems:
+        raise CheckpointError(f"{source}: does not match the 3DOI {config.name} network: " + "; ".join(problems))
+
+
+def load_network(path: str | os.PathLike, config: EncoderConfig | None = None) -> ThreeDOINet:
+    """Build the network for `path` and load it strictly; the network is in eval mode on the CPU."""
+    state_dict = read_state_dict(path)
+    config = config or detect_config(state_dict)
+    net = ThreeDOINet(config)
+    expected = {k: v.shape for k, v in net.state_dict().items()}
+    check_state_dict(state_dict, expected, str(path), config)
+    bad = [k for k, v in state_dict.items() if not v.is_floating_point()]
+    if bad:
+        raise CheckpointError(f"{path}: {len(bad)} tensors are not floating point ({_first(bad)})")
+    net.load_state_dict(state_dict, strict=True)
+    return net.eval()
+
+
+def synthetic_state_dict(config: EncoderConfig, seed: int) -> dict[str, torch.Tensor]:
+    """Deterministic random weights with the released key set, for tests and smoke runs only.
+
+    Every tensor is non-trivial (norm gains near 1, small biases, non-zero position tables) so
+    that tests exercise every parameter; weights are scaled by 1/sqrt(fan-in) so activations stay
+    in a sensible range through all blocks.
+    """
+    generator = torch.Generator().manual_seed(seed)
+    net = ThreeDOINet(config)
+    modules = dict(net.named_modules())
+    out: dict[str, torch.Tensor] = {}
+    for name, tensor in net.state_dict().items():
+        owner = modules[name.rpartition(".")[0]]
+        noise = torch.randn(tensor.shape, generator=generator)
+        if tensor.ndim == 1:
+            out[name] = (1.0 if name.endswith(".weight") else 0.0) + 0.05 * noise
+        elif isinstance(owner, nn.Embedding) or name.endswith("gaussian_matrix"):
+            out[name] = noise  # learned tokens and the Fourier matrix are unit-scale in SAM
+        elif "rel_pos" in name or name.endswith("pos_embed"):
+            out[name] = 0.1 * noise
+        else:
+            # A stride-2, kernel-2 transposed conv feeds each output from one input pixel.
+            fan_in = tensor.shape[0] if isinstance(owner, nn.ConvTranspose2d) else math.prod(tensor.shape[1:])
+            out[name] = noise / math.sqrt(fan_in)
+    return out
+
+
+def make_test_checkpoint(out: str | os.PathLike, seed: int = 0, config: EncoderConfig = VIT_B) -> Path:
+    """Write a synthetic checkpoint in the authors' format ({"model": state_dict}) atomically."""
+    out = Path(out)
+    state = {"model": synthetic_state_dict(config, seed)}
+    with atomic_path(out) as tmp:
+        if out.suffix == ".safetensors":
+            from safetensors.torch import save_file
+
+            save_file(state["model"], str(tmp))
+        else:
+            # Through a file object, so the archive's root folder is always "archive" and the
+            # bytes do not depend on the (temporary) file name.
+            with open(tmp, "wb") as f:
+                torch.save(state, f)
+    return out

@@ -1,0 +1,45 @@
+"""Pieces shared by several subcommands: argument types, image reading, the error type."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+
+class CommandError(Exception):
+    """A failure the user can act on; printed as one line, exit status 1."""
+
+
+def point_arg(text: str) -> tuple[float, float]:
+    """argparse type for `X,Y` in pixels."""
+    parts = text.split(",")
+    try:
+        if len(parts) != 2:
+            raise ValueError
+        x, y = float(parts[0]), float(parts[1])
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected X,Y in pixels, got {text!r}") from None
+    return x, y
+
+
+def read_rgb(path: str | Path) -> np.ndarray:
+    """An image file as HxWx3 uint8 RGB (EXIF orientation applied), or CommandError."""
+    path = Path(path)
+    if not path.is_file():
+        raise CommandError(f"{path}: no such image file")
+    bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if bgr is None:
+        raise CommandError(f"{path}: not a readable image (unknown format or corrupt)")
+    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+
+
+def add_model_args(parser: argparse.ArgumentParser) -> None:
+    """--checkpoint, --device, --precision: how every model-running command chooses its model."""
+    from ..predictor import DEVICES, PRECISIONS
+
+    parser.add_argument("--checkpoint", required=True, help="3DOI checkpoint (.pth as released, state dict, or .safetensors)")
+    parser.add_argument("--device", default="cpu", choices=DEVICES, help="where to run (default: cpu)")
+    parser.add_argument("--precision", default="fp32", choices=PRECISIONS, help="arithmetic (default: fp32)")

@@ -1,0 +1,1 @@
+"""The network itself: module and parameter names follow the released checkpoint."""

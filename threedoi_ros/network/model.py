@@ -1,0 +1,75 @@
+"""The 3DOI network: SAM ViT encoder, point prompts, and three SAM-style decoders.
+
+`ThreeDOINet` holds exactly the modules of the released checkpoint (585 keys for ViT-B). It works
+in the padded 1024x1024 input frame; resizing, cropping and decoding live in `preprocess`,
+`postprocess` and the predictor.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+
+from .config import DECODER_DIM, VIT_B, EncoderConfig
+from .image_encoder import ImageEncoderViT
+from .mask_decoder import MaskDecoder
+from .prompt_encoder import PromptEncoder
+
+
+@dataclass
+class QueryOutputs:
+    """Raw network outputs for N queries on one image (low-resolution maps, head logits)."""
+
+    mask_logits: torch.Tensor  # (N, 256, 256)
+    affordance_logits: torch.Tensor  # (N, 256, 256)
+    movable: torch.Tensor  # (N, 3)
+    rigid: torch.Tensor  # (N, 2)
+    articulation: torch.Tensor  # (N, 3), the checkpoint's `kinematic_embed`
+    action: torch.Tensor  # (N, 3)
+    axis: torch.Tensor  # (N, 3): (sin 2t, cos 2t, r) before normalisation
+
+
+class ThreeDOINet(nn.Module):
+    def __init__(self, encoder: EncoderConfig = VIT_B) -> None:
+        super().__init__()
+        grid = encoder.grid_size
+        self.encoder_config = encoder
+        self.image_encoder = ImageEncoderViT(encoder)
+        self.prompt_encoder = PromptEncoder(DECODER_DIM, (grid, grid), (encoder.img_size, encoder.img_size))
+        self.mask_decoder = MaskDecoder(DECODER_DIM, properties=True)
+        self.affordance_decoder = MaskDecoder(DECODER_DIM)
+        self.depth_decoder = MaskDecoder(DECODER_DIM)
+        self.depth_query = nn.Embedding(2, DECODER_DIM)
+
+    def encode(self, image: torch.Tensor) -> torch.Tensor:
+        """(1, 3, 1024, 1024) normalised, padded image -> (1, 256, 64, 64) embedding."""
+        return self.image_encoder(image)
+
+    def decode_depth(self, embedding: torch.Tensor) -> torch.Tensor:
+        """(1, 256, 256) low-resolution relative depth, prompted by the learned depth query."""
+        sparse = self.depth_query.weight.unsqueeze(0)
+        dense = torch.zeros_like(embedding)
+        return self.depth_decoder(embedding, self.prompt_encoder.dense_pe(), sparse, dense).low_res_logits
+
+    def decode_queries(self, embedding: torch.Tensor, points: torch.Tensor) -> QueryOutputs:
+        """Query points (N, 2), pixels (x, y) of the padded input -> per-query outputs.
+
+        The queries form a batch; no query sees another, so results do not depend on N.
+        """
+        sparse = self.prompt_encoder.embed_points(points)
+        dense = self.prompt_encoder.dense_embedding()
+        pe = self.prompt_encoder.dense_pe()
+        masks = self.mask_decoder(embedding, pe, sparse, dense)
+        affordance = self.affordance_decoder(embedding, pe, sparse, dense)
+        heads = masks.properties
+        return QueryOutputs(
+            mask_logits=masks.low_res_logits,
+            affordance_logits=affordance.low_res_logits,
+            movable=heads["movable_embed"],
+            rigid=heads["rigid_embed"],
+            articulation=heads["kinematic_embed"],
+            action=heads["action_embed"],
+            axis=heads["axis_embed"],
+        )

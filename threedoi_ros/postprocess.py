@@ -1,0 +1,46 @@
+"""From the decoders' 256x256 maps to the model frame, and from the model frame to the user's image."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from torch.nn import functional as F
+
+from .network.config import MODEL_HEIGHT, MODEL_WIDTH
+
+
+def low_res_to_model_frame(maps: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
+    """(N, 256, 256) maps over the padded square -> (N, *size) over the 768x1024 model frame.
+
+    As the authors do it: bilinear up to 1024x1024, keep the top 768 rows (the unpadded image),
+    bilinear to `size`. Resizing to (768, 1024) itself is an exact copy, so it is skipped.
+    """
+    up = F.interpolate(maps[:, None], size=(MODEL_WIDTH, MODEL_WIDTH), mode="bilinear", align_corners=False)
+    up = up[..., :MODEL_HEIGHT, :]
+    if tuple(size) != (MODEL_HEIGHT, MODEL_WIDTH):
+        up = F.interpolate(up, size=tuple(size), mode="bilinear", align_corners=False)
+    return up[:, 0]
+
+
+def resize_maps(maps: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """(N, h, w) float maps -> (N, *size) with the same bilinear (half-pixel) rule; identity if equal."""
+    if maps.shape[-2:] == tuple(size):
+        return maps
+    t = torch.from_numpy(np.ascontiguousarray(maps, dtype=np.float32))[:, None]
+    return F.interpolate(t, size=tuple(size), mode="bilinear", align_corners=False)[:, 0].numpy()
+
+
+def box_from_mask(mask: np.ndarray) -> np.ndarray:
+    """Tight box (x_min, y_min, x_max, y_max) of a model-frame mask, normalised by (1024, 768).
+
+    Max is inclusive (pixel indices). An empty mask gives the full-image box, as the authors'
+    evaluation does.
+    """
+    height, width = mask.shape
+    cols = np.flatnonzero(mask.any(axis=0))
+    rows = np.flatnonzero(mask.any(axis=1))
+    if cols.size == 0:
+        x0, y0, x1, y1 = 0, 0, width - 1, height - 1
+    else:
+        x0, x1, y0, y1 = cols[0], cols[-1], rows[0], rows[-1]
+    return np.array([x0 / width, y0 / height, x1 / width, y1 / height], dtype=np.float32)
