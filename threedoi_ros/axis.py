@@ -10,6 +10,7 @@ from __future__ import annotations
 import numpy as np
 
 EPS = 1e-5
+UNIT_EPS = 1e-12  # F.normalize's floor on the norm
 MAX_OFFSET = np.sqrt(2) / 2
 
 
@@ -65,6 +66,17 @@ def decode_axis(params: np.ndarray, centers: np.ndarray) -> np.ndarray:
         found.sort(key=lambda p: p[0])
         segments[i] = (found[0][0], found[0][1], found[1][0], found[1][1])
     return segments
+
+
+def decode_axis_head(params: np.ndarray, centers: np.ndarray) -> np.ndarray:
+    """(N, 3) raw axis-head outputs (a, b, r) and (N, 2) centres -> (N, 4) segments.
+
+    (a, b) is first scaled to unit length (F.normalize, r untouched), as the authors' evaluation
+    and demo do, then decoded with `decode_axis`.
+    """
+    params = np.asarray(params, dtype=np.float64).reshape(-1, 3)
+    norm = np.maximum(np.linalg.norm(params[:, :2], axis=1, keepdims=True), UNIT_EPS)
+    return decode_axis(np.concatenate([params[:, :2] / norm, params[:, 2:]], axis=1), centers)
 
 
 def encode_axis(segments: np.ndarray, centers: np.ndarray) -> np.ndarray:
