@@ -45,7 +45,7 @@ def vit_b_checkpoint(tmp_path_factory) -> Path:
 def tiny_predictor(tiny_checkpoint):
     from threedoi_ros import Predictor
 
-    return Predictor.from_checkpoint(tiny_checkpoint)
+    return Predictor.from_checkpoint(tiny_checkpoint, precision="fp32")
 
 
 @pytest.fixture(scope="session")

@@ -80,8 +80,6 @@ def test_window_partition_pads_with_zeros_and_round_trips():
         ((0.0, -1.0, 0.1), (0.5, 0.5), (0.0, 0.6, 1.0, 0.6)),
         # the diagonal through (0, 0) and (1, 1): t = 3pi/4, 2t = 3pi/2 -> (-1, 0), r = 0
         ((-1.0, 0.0, 0.0), (0.5, 0.5), (0.0, 0.0, 1.0, 1.0)),
-        # unnormalised head output: only the direction of (a, b) matters, r is divided by the norm
-        ((0.0, 3.0, -0.6), (0.5, 0.5), (0.3, 0.0, 0.3, 1.0)),
         # centre of an off-centre box (0.25, 0.75): vertical line through x = 0.25 + 0.1
         ((0.0, 1.0, 0.1), (0.25, 0.75), (0.35, 0.0, 0.35, 1.0)),
     ],
@@ -92,6 +90,15 @@ def test_axis_decode_known_lines(params, center, expected):
     want = sorted([(expected[0], expected[1]), (expected[2], expected[3])], key=lambda p: (round(p[0], 3), p[1]))
     np.testing.assert_allclose(np.array(got), np.array(want), atol=1e-4)
     assert seg[0] <= seg[2]
+
+
+def test_axis_head_output_is_normalised_before_decoding():
+    """The head's (a, b) is scaled to unit length first, r is not: (0, 3, -0.2) is x = 0.3."""
+    from threedoi_ros.axis import decode_axis_head
+
+    seg = decode_axis_head(np.array([[0.0, 3.0, -0.2], [0.0, 0.001, 0.1]]), np.array([[0.5, 0.5], [0.25, 0.75]]))
+    np.testing.assert_allclose(seg[0][[0, 2]], [0.3, 0.3], atol=1e-4)
+    np.testing.assert_allclose(seg[1][[0, 2]], [0.35, 0.35], atol=1e-3)
 
 
 def test_axis_offset_is_clamped():
@@ -184,3 +191,41 @@ def test_classification_label_and_probs():
     assert c.label == "rotation" and c.index == 1
     assert sum(c.probs.values()) == pytest.approx(1.0)
     assert c.probs["rotation"] == pytest.approx(math.exp(2) / (1 + math.exp(2) + math.exp(1)))
+
+
+def test_attention_reformulations_equal_plain_attention():
+    from threedoi_ros.network.transformer import Attention
+
+    torch.manual_seed(0)
+    attn = Attention(256, 8, downsample_rate=2).double()
+    tokens = torch.randn(3, 7, 256, dtype=torch.float64)
+    image_k = torch.randn(3, 4096, 256, dtype=torch.float64)
+    image_v = torch.randn(3, 4096, 256, dtype=torch.float64)
+    with torch.no_grad():
+        torch.testing.assert_close(attn.tokens_to_image(tokens, image_k, image_v), attn(tokens, image_k, image_v), rtol=1e-10, atol=1e-10)
+        torch.testing.assert_close(attn.image_to_tokens(image_k, tokens, tokens), attn(image_k, tokens, tokens), rtol=1e-10, atol=1e-10)
+
+
+def test_channels_last_upscaling_equals_the_sequential():
+    from threedoi_ros.checkpoint import synthetic_state_dict
+    from threedoi_ros.network.config import TINY
+    from threedoi_ros.network.mask_decoder import MaskDecoder
+
+    decoder = MaskDecoder(256)
+    prefix = "mask_decoder."
+    decoder.load_state_dict({k[len(prefix):]: v for k, v in synthetic_state_dict(TINY, 1).items() if k.startswith(prefix) and "_embed" not in k})
+    decoder = decoder.double()
+    x = torch.randn(2, 256, 16, 16, dtype=torch.float64)
+    with torch.no_grad():
+        expected = decoder.output_upscaling(x).permute(0, 2, 3, 1)
+        torch.testing.assert_close(decoder.upscale(x.permute(0, 2, 3, 1)), expected, rtol=1e-10, atol=1e-10)
+
+
+def test_window_padding_with_the_bias_equals_projecting_zero_tokens():
+    qkv = torch.nn.Linear(8, 24).double()
+    x = torch.randn(1, 64, 64, 8, dtype=torch.float64)
+    with torch.no_grad():
+        padded_input, _ = window_partition(x, 14)
+        expected = qkv(padded_input)
+        got, _ = window_partition(qkv(x), 14, fill=qkv.bias)
+    torch.testing.assert_close(got, expected, rtol=1e-12, atol=1e-12)

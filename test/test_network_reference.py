@@ -27,7 +27,7 @@ def tiny_reference(tiny_predictor, tiny_checkpoint, photos):
 
 def test_image_embedding_matches_reference(tiny_reference):
     predictor, _, expected = tiny_reference
-    got = predictor._embedding[0].numpy()
+    got = predictor._context.embedding[0].numpy()
     np.testing.assert_allclose(got, expected["embedding"], atol=2e-4, rtol=1e-4)
 
 

@@ -84,10 +84,10 @@ def test_a_query_does_not_change_when_others_are_added(tiny_predictor, photos):
 def test_many_clicks_reuse_one_encoding(tiny_predictor, photos):
     rgb = photos["AR_0Mi_dDnmF2Y_6_2610_15.jpg"]
     tiny_predictor.set_image(rgb)
-    embedding = tiny_predictor._embedding
+    context = tiny_predictor._context
     tiny_predictor.predict([[1.0, 1.0]])
     tiny_predictor.predict([[2.0, 2.0], [3.0, 3.0]])
-    assert tiny_predictor._embedding is embedding
+    assert tiny_predictor._context is context
 
 
 def test_different_points_give_different_answers(tiny_predictor, photos):

@@ -1,15 +1,28 @@
-"""Timing and memory of the predictor on this machine, printed as a table."""
+"""Measuring the predictor: the exact (fp32) and fast path side by side, their agreement, and how
+close the fast path comes to what the hardware allows. `threedoi bench` prints the tables."""
 
 from __future__ import annotations
 
+import json
 import platform
-import resource
 import statistics
+import subprocess
+import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
+import torch
+from torch.utils.flop_counter import FlopCounterMode, register_flop_formula
+
+from .axis import decode_axis_head
+from .metrics import affordance_sim, ea_score, mask_iou
+from .predictor import Predictor
+from .preprocess import image_to_input
+from .properties import HEADS
+from .results import QueryResult
 
 
 def cpu_model() -> str:
@@ -26,33 +39,18 @@ def cpu_model() -> str:
 
 def peak_rss_mib() -> float:
     """High-water resident set of this process so far (Linux reports KiB)."""
+    import resource
+
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-
-
-def timed(fn: Callable[[], object], repeats: int) -> list[float]:
-    """Wall seconds of `repeats` calls of `fn`."""
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - start)
-    return times
-
-
-@dataclass(frozen=True)
-class Row:
-    stage: str
-    seconds: list[float]
-    peak_mib: float
-
-    def cells(self) -> list[str]:
-        return [self.stage, f"{statistics.median(self.seconds):.3f}", f"{min(self.seconds):.3f}", f"{len(self.seconds)}", f"{self.peak_mib:.0f}"]
 
 
 def format_table(header: list[str], rows: list[list[str]]) -> str:
     """A Markdown table (it reads as plain text too)."""
     widths = [max(len(r[i]) for r in [header, *rows]) for i in range(len(header))]
-    line = lambda cells: "| " + " | ".join(c.ljust(w) for c, w in zip(cells, widths)) + " |"
+
+    def line(cells: list[str]) -> str:
+        return "| " + " | ".join(c.ljust(w) for c, w in zip(cells, widths)) + " |"
+
     return "\n".join([line(header), "|" + "|".join("-" * (w + 2) for w in widths) + "|", *(line(r) for r in rows)])
 
 
@@ -61,3 +59,159 @@ def query_points(rgb: np.ndarray, n: int, seed: int = 0) -> np.ndarray:
     h, w = rgb.shape[:2]
     rng = np.random.default_rng(seed)
     return np.stack([rng.uniform(0, w - 1, n), rng.uniform(0, h - 1, n)], axis=1)
+
+
+def median_seconds(fn: Callable[[], object], repeats: int) -> float:
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - start)
+    return statistics.median(times)
+
+
+@dataclass(frozen=True)
+class PathTimes:
+    """Median seconds of one path on one photo."""
+
+    encode: float
+    decode_per_query: float
+    postprocess: float  # for the 5-query call
+    five_queries: float  # predict(5 points) on an encoded image
+    predict_1: float
+    predict_15: float
+
+    @property
+    def whole_five(self) -> float:
+        return self.encode + self.five_queries
+
+
+def time_path(predictor: Predictor, rgb: np.ndarray, repeats: int) -> PathTimes:
+    points = {n: query_points(rgb, n, seed=n) for n in (1, 5, 15)}
+    predictor.set_image(rgb)  # warm-up: first-call allocations and kernel selection
+    predictor.predict(points[5])
+    encode = median_seconds(lambda: predictor.set_image(rgb), repeats)
+    decode, post, five = [], [], []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        predictor.predict(points[5])
+        five.append(time.perf_counter() - start)
+        decode.append(predictor.timings.decode / 5)
+        post.append(predictor.timings.postprocess)
+    return PathTimes(
+        encode=encode,
+        decode_per_query=statistics.median(decode),
+        postprocess=statistics.median(post),
+        five_queries=statistics.median(five),
+        predict_1=median_seconds(lambda: predictor.predict(points[1]), repeats),
+        predict_15=median_seconds(lambda: predictor.predict(points[15]), repeats),
+    )
+
+
+@dataclass(frozen=True)
+class Fidelity:
+    """Agreement of the fast path with the exact path over many queries on several photos."""
+
+    queries: int
+    mask_iou_mean: float
+    mask_iou_min: float
+    argmax_agreement: dict[str, float]  # head -> fraction of queries with the same class
+    affordance_sim_mean: float
+    axis_ea_mean: float
+    depth_relative_error: float  # mean over images of |fast - exact|_1 / |exact|_1 (raw depth)
+
+
+def compare(exact: Sequence[QueryResult], fast: Sequence[QueryResult]) -> dict[str, np.ndarray]:
+    """Per-query agreement figures of two answers to the same queries."""
+    both_empty = np.array([not (e.model_mask.any() or f.model_mask.any()) for e, f in zip(exact, fast)])
+    iou = np.where(both_empty, 1.0, np.nan_to_num(mask_iou(np.stack([f.model_mask for f in fast]), np.stack([e.model_mask for e in exact]))))
+    centers = lambda rs: np.array([[(r.box_normalized[0] + r.box_normalized[2]) / 2, (r.box_normalized[1] + r.box_normalized[3]) / 2] for r in rs])
+    seg_exact = decode_axis_head(np.stack([e.axis.params for e in exact]), centers(exact))
+    seg_fast = decode_axis_head(np.stack([f.axis.params for f in fast]), centers(fast))
+    figures = {
+        "iou": iou,
+        "sim": affordance_sim(np.stack([f.affordance for f in fast]), np.stack([e.affordance for e in exact])),
+        "ea": ea_score(seg_fast, seg_exact).ea,
+    }
+    for head in HEADS:
+        figures[head] = np.array([getattr(e, head).index == getattr(f, head).index for e, f in zip(exact, fast)])
+    return figures
+
+
+def fidelity(exact: Predictor, fast: Predictor, photos: Sequence[np.ndarray], points_per_photo: int) -> Fidelity:
+    per_query: dict[str, list[np.ndarray]] = {}
+    depth_errors = []
+    for i, rgb in enumerate(photos):
+        points = query_points(rgb, points_per_photo, seed=100 + i)
+        answers_exact = exact.predict_image(rgb, points)
+        answers_fast = fast.predict_image(rgb, points)
+        depth_errors.append(float(np.abs(fast.depth - exact.depth).sum() / max(np.abs(exact.depth).sum(), 1e-12)))
+        for key, values in compare(answers_exact, answers_fast).items():
+            per_query.setdefault(key, []).append(values)
+    joined = {k: np.concatenate(v) for k, v in per_query.items()}
+    return Fidelity(
+        queries=len(joined["iou"]),
+        mask_iou_mean=float(joined["iou"].mean()),
+        mask_iou_min=float(joined["iou"].min()),
+        argmax_agreement={head: float(joined[head].mean()) for head in HEADS},
+        affordance_sim_mean=float(joined["sim"].mean()),
+        axis_ea_mean=float(joined["ea"].mean()),
+        depth_relative_error=float(np.mean(depth_errors)),
+    )
+
+
+@dataclass(frozen=True)
+class Floor:
+    """The fast path's encoder against its arithmetic floor on this machine."""
+
+    encoder_gflop: float  # matrix-product FLOPs of one image encoding (encoder + depth decoder)
+    bf16_gflops: float  # bf16 GEMM rate measured now on the encoder's linear-layer shapes
+    floor_seconds: float
+
+
+@register_flop_formula(torch.ops.aten._scaled_dot_product_flash_attention_for_cpu)
+def _cpu_attention_flops(query_shape, key_shape, value_shape, *args, out_shape=None, **kwargs) -> int:
+    """torch's counter knows the CUDA attention kernels only: q k^T and attn v for the CPU one."""
+    batch, heads, length, dim = query_shape
+    return 2 * batch * heads * length * key_shape[-2] * (dim + value_shape[-1])
+
+
+def encoder_flops(predictor: Predictor, rgb: np.ndarray) -> float:
+    """Matrix-product FLOPs (matmul, linear, conv, attention) of one `set_image`, counted by torch."""
+    with torch.no_grad(), FlopCounterMode(display=False) as counter:
+        context = predictor.net.encode(image_to_input(rgb, predictor.device))
+        predictor.net.decode_depth(context)
+    return float(counter.get_total_flops())
+
+
+def bf16_gemm_rate(shapes: Sequence[tuple[int, int, int]] = ((4096, 768, 2304), (4096, 768, 768), (4096, 768, 3072), (4096, 3072, 768)), repeats: int = 5) -> float:
+    """GFLOP/s of bf16 matrix products of the encoder's (tokens, in, out) shapes, measured now."""
+    total_flop, total_s = 0.0, 0.0
+    with torch.inference_mode():
+        for m, k, n in shapes:
+            a = torch.randn(m, k).bfloat16()
+            w = torch.randn(n, k).bfloat16()
+            torch.nn.functional.linear(a, w)
+            total_s += median_seconds(lambda: torch.nn.functional.linear(a, w), repeats)
+            total_flop += 2.0 * m * k * n
+    return total_flop / total_s / 1e9
+
+
+def peak_memory_of_path(checkpoint: Path, precision: str, image: Path, device: str) -> float:
+    """Peak resident MiB of a fresh process that loads one predictor, encodes and answers 15 queries.
+
+    A child process, so that the other path's model and buffers in this one do not count.
+    """
+    code = (
+        "import json, sys\n"
+        "from threedoi_ros.benchmark import peak_rss_mib, query_points\n"
+        "from threedoi_ros.commands.common import read_rgb\n"
+        "from threedoi_ros.predictor import Predictor\n"
+        f"p = Predictor.from_checkpoint({str(checkpoint)!r}, device={device!r}, precision={precision!r})\n"
+        f"rgb = read_rgb({str(image)!r})\n"
+        "p.predict_image(rgb, query_points(rgb, 15))\n"
+        "p.predict_image(rgb, query_points(rgb, 15))\n"
+        "print(json.dumps(peak_rss_mib()))\n"
+    )
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    return float(json.loads(proc.stdout.strip().splitlines()[-1]))

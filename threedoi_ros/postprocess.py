@@ -2,24 +2,39 @@
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 import torch
 from torch.nn import functional as F
 
-from .network.config import MODEL_HEIGHT, MODEL_WIDTH
+from .network.config import LOW_RES, MODEL_HEIGHT, MODEL_WIDTH
+
+
+@functools.lru_cache(maxsize=8)
+def _frame_operators(size: tuple[int, int], device: str) -> tuple[torch.Tensor, torch.Tensor]:
+    """Row (size[0], 256) and column (size[1], 256) matrices of the authors' resampling chain.
+
+    Bilinear resampling is separable and linear, so "up to 1024x1024, keep the top 768 rows,
+    resize to `size`" is rows @ map @ cols.T. The matrices are that chain applied to the identity,
+    built in float64 once per size.
+    """
+    eye = torch.eye(LOW_RES, dtype=torch.float64)[None, None]
+    rows = F.interpolate(eye, size=(MODEL_WIDTH, LOW_RES), mode="bilinear", align_corners=False)[..., :MODEL_HEIGHT, :]
+    rows = F.interpolate(rows, size=(size[0], LOW_RES), mode="bilinear", align_corners=False)[0, 0]
+    cols = F.interpolate(eye, size=(LOW_RES, MODEL_WIDTH), mode="bilinear", align_corners=False)
+    cols = F.interpolate(cols, size=(LOW_RES, size[1]), mode="bilinear", align_corners=False)[0, 0].T
+    return rows.float().to(device), cols.float().to(device)
 
 
 def low_res_to_model_frame(maps: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
     """(N, 256, 256) maps over the padded square -> (N, *size) over the 768x1024 model frame.
 
-    As the authors do it: bilinear up to 1024x1024, keep the top 768 rows (the unpadded image),
-    bilinear to `size`. Resizing to (768, 1024) itself is an exact copy, so it is skipped.
+    What the authors do (bilinear up to 1024x1024, keep the top 768 rows, i.e. the unpadded image,
+    bilinear to `size`) in one step, without the 1024x1024 intermediate.
     """
-    up = F.interpolate(maps[:, None], size=(MODEL_WIDTH, MODEL_WIDTH), mode="bilinear", align_corners=False)
-    up = up[..., :MODEL_HEIGHT, :]
-    if tuple(size) != (MODEL_HEIGHT, MODEL_WIDTH):
-        up = F.interpolate(up, size=tuple(size), mode="bilinear", align_corners=False)
-    return up[:, 0]
+    rows, cols = _frame_operators(tuple(size), str(maps.device))
+    return rows @ maps.float() @ cols.T
 
 
 def resize_maps(maps: np.ndarray, size: tuple[int, int]) -> np.ndarray:

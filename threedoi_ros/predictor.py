@@ -3,40 +3,38 @@
 from __future__ import annotations
 
 import os
+import time
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
 import torch
 
 from .affordance import cell_to_pixel, peak_cell
-from .axis import decode_axis
-from .checkpoint import CheckpointError, load_network
+from .axis import decode_axis_head
+from .checkpoint import CheckpointError, load_network, synthetic_state_dict
 from .files import sha256_file
 from .network.config import AFFORDANCE_HEIGHT, AFFORDANCE_WIDTH, CONFIGS, MODEL_HEIGHT, MODEL_WIDTH
-from .network.model import ThreeDOINet
+from .network.image_encoder import set_compute_dtype
+from .network.model import ImageContext, ThreeDOINet
 from .postprocess import box_from_mask, low_res_to_model_frame, resize_maps
 from .preprocess import image_to_input, points_to_model, validate_image, validate_points
 from .properties import ACTION, ARTICULATION, MOVABLE, RIGID, Classification
 from .results import AxisPrediction, QueryResult
+from .runtime import Runtime, configure
 
-DEVICES = ("cpu", "cuda", "auto")
-PRECISIONS = ("fp32",)
-
-
-def resolve_device(device: str) -> torch.device:
-    if device not in DEVICES:
-        raise ValueError(f"device: expected one of {', '.join(DEVICES)}, got {device!r}")
-    if device == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    if device == "cuda" and not torch.cuda.is_available():
-        raise ValueError("device: 'cuda' requested but torch sees no CUDA device")
-    return torch.device(device)
+SYNTHETIC_PREFIX = "synthetic:"
 
 
-def resolve_precision(precision: str) -> str:
-    if precision not in PRECISIONS:
-        raise ValueError(f"precision: expected one of {', '.join(PRECISIONS)}, got {precision!r}")
-    return precision
+@dataclass(frozen=True)
+class StageTimes:
+    """Wall seconds of the last `set_image` (encode: encoder + depth) and `predict` (decode: the
+    decoders and the maps into the model frame; postprocess: boxes, axes, input resolution)."""
+
+    encode: float = 0.0
+    decode: float = 0.0
+    postprocess: float = 0.0
+    queries: int = 0
 
 
 class Predictor:
@@ -46,25 +44,57 @@ class Predictor:
     encoder and the mask/affordance decoders, so many clicks on one image cost one encoding.
     """
 
-    def __init__(self, net: ThreeDOINet, device: str = "cpu", precision: str = "fp32", checkpoint_sha256: str | None = None) -> None:
-        self.device = resolve_device(device)
-        self.precision = resolve_precision(precision)
-        self.net = net.to(self.device).eval()
+    def __init__(self, net: ThreeDOINet, runtime: Runtime, checkpoint_sha256: str | None = None) -> None:
+        self.runtime = runtime
+        self.net = net.to(self.device).eval().requires_grad_(False)
+        if self.runtime.dtype != torch.float32:
+            set_compute_dtype(self.net.image_encoder, self.runtime.dtype)
         self.checkpoint_sha256 = checkpoint_sha256
-        self._embedding: torch.Tensor | None = None
+        self._context: ImageContext | None = None
         self._depth: np.ndarray | None = None
         self._image_size: tuple[int, int] | None = None
+        self.timings = StageTimes()
 
     @classmethod
-    def from_checkpoint(cls, path: str | os.PathLike, device: str = "cpu", precision: str = "fp32", config: str | None = None) -> Predictor:
+    def from_checkpoint(cls, path: str | os.PathLike, device: str = "cpu", precision: str = "auto", config: str | None = None, threads: int | None = None) -> Predictor:
         """Load the authors' checkpoint (or a bare state dict, or .safetensors) strictly.
 
-        Raises CheckpointError (a ValueError) with a one-line reason for any unusable file.
+        precision: "auto" (default) runs the fast path where the hardware has it (bf16 on AMX or
+        CUDA), else fp32; "fp32" is the exact path. Raises CheckpointError (a ValueError) with a
+        one-line reason for any unusable file.
         """
         if config is not None and config not in CONFIGS:
             raise ValueError(f"config: expected one of {', '.join(CONFIGS)}, got {config!r}")
+        runtime = configure(device, precision, threads)  # checks the options before the slow load
         net = load_network(path, CONFIGS[config] if config else None)
-        return cls(net, device=device, precision=precision, checkpoint_sha256=sha256_file(Path(path)))
+        return cls(net, runtime, checkpoint_sha256=sha256_file(Path(path)))
+
+    @classmethod
+    def open(cls, spec: str, device: str = "cpu", precision: str = "auto", threads: int | None = None) -> Predictor:
+        """A checkpoint path, or `synthetic:<vit_b|tiny>[:seed]` to ask for synthetic test weights
+        by name (for tests and demos; the answers are meaningless). Nothing else falls back to them."""
+        if not spec.startswith(SYNTHETIC_PREFIX):
+            return cls.from_checkpoint(Path(spec).expanduser(), device=device, precision=precision, threads=threads)
+        name, _, seed = spec[len(SYNTHETIC_PREFIX):].partition(":")
+        if name not in CONFIGS or (seed and not seed.isdigit()):
+            raise ValueError(f"checkpoint: {spec!r} is not synthetic:<{'|'.join(CONFIGS)}>[:seed]")
+        runtime = configure(device, precision, threads)
+        net = ThreeDOINet(CONFIGS[name])
+        net.load_state_dict(synthetic_state_dict(CONFIGS[name], int(seed or 0)))
+        return cls(net, runtime, checkpoint_sha256=None)
+
+    @property
+    def device(self) -> torch.device:
+        return self.runtime.device
+
+    @property
+    def precision(self) -> str:
+        """The arithmetic that runs: "fp32" (exact) or "bf16"/"fp16" (fast)."""
+        return self.runtime.precision
+
+    def describe(self) -> str:
+        """What runs, for logs: device, precision, exact or fast path, threads."""
+        return self.runtime.describe()
 
     @property
     def image_size(self) -> tuple[int, int]:
@@ -88,34 +118,42 @@ class Predictor:
     def set_image(self, rgb: np.ndarray) -> None:
         """Encode an HxWx3 uint8 RGB image of any size and compute its depth."""
         rgb = validate_image(rgb)
-        embedding = self.net.encode(image_to_input(rgb, self.device))
-        depth = low_res_to_model_frame(self.net.decode_depth(embedding), (MODEL_HEIGHT, MODEL_WIDTH))
-        self._embedding = embedding
+        start = time.perf_counter()
+        context = self.net.encode(image_to_input(rgb, self.device))
+        depth = low_res_to_model_frame(self.net.decode_depth(context), (MODEL_HEIGHT, MODEL_WIDTH))
+        self._context = context
         self._depth = depth[0].float().cpu().numpy()
         self._image_size = (rgb.shape[0], rgb.shape[1])
+        self.timings = replace(self.timings, encode=time.perf_counter() - start)
 
     @torch.inference_mode()
     def predict(self, points: object) -> list[QueryResult]:
         """Answer query points (N, 2) given in pixels (x, y) of the current image, in order."""
-        if self._embedding is None:
+        if self._context is None:
             raise RuntimeError("no image: call set_image first")
         size = self.image_size
         pts = validate_points(points, size)
         model_pts = points_to_model(pts, size)
-        out = self.net.decode_queries(self._embedding, torch.from_numpy(model_pts).to(self.device, torch.float32))
-
+        start = time.perf_counter()
+        out = self.net.decode_queries(self._context, torch.from_numpy(model_pts).to(self.device, torch.float32))
         model_logits = low_res_to_model_frame(out.mask_logits, (MODEL_HEIGHT, MODEL_WIDTH)).float().cpu().numpy()
         affordance = low_res_to_model_frame(out.affordance_logits, (AFFORDANCE_HEIGHT, AFFORDANCE_WIDTH))
         affordance = torch.sigmoid(affordance).float().cpu().numpy()
         heads = {name: getattr(out, name).float().cpu().numpy() for name in ("movable", "rigid", "articulation", "action", "axis")}
+        decoded = time.perf_counter()
+        results = self._results(pts, model_pts, model_logits, affordance, heads)
+        self.timings = replace(self.timings, decode=decoded - start, postprocess=time.perf_counter() - decoded, queries=len(pts))
+        return results
 
+    def _results(self, pts: np.ndarray, model_pts: np.ndarray, model_logits: np.ndarray, affordance: np.ndarray, heads: dict[str, np.ndarray]) -> list[QueryResult]:
+        """Model-frame maps and head outputs -> one QueryResult per query, in the input's pixels."""
+        size = self.image_size
         model_masks = model_logits > 0
         boxes_norm = np.stack([box_from_mask(m) for m in model_masks])
         centers = np.stack([(boxes_norm[:, 0] + boxes_norm[:, 2]) / 2, (boxes_norm[:, 1] + boxes_norm[:, 3]) / 2], axis=1)
-        segments_norm = decode_axis(heads["axis"], centers)
+        segments_norm = decode_axis_head(heads["axis"], centers)
         input_logits = resize_maps(model_logits, size)
         scale = np.array([size[1], size[0], size[1], size[0]], dtype=np.float64)
-
         results = []
         for i in range(len(pts)):
             peak = cell_to_pixel(peak_cell(affordance[i]), (AFFORDANCE_HEIGHT, AFFORDANCE_WIDTH), size)
@@ -149,4 +187,4 @@ class Predictor:
         return self.predict(points)
 
 
-__all__ = ["Predictor", "CheckpointError", "resolve_device"]
+__all__ = ["Predictor", "CheckpointError"]

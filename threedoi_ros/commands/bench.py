@@ -1,6 +1,9 @@
-"""`threedoi bench`: checkpoint load, image encoding and query decoding times and peak memory.
+"""`threedoi bench`: the exact (fp32) and the fast path side by side on the same photos.
 
-Synthetic weights cost exactly what the real ones do; `--synthetic` uses them only when asked.
+Prints per-stage times with the fast/exact ratio, the peak memory of each path, how closely the
+fast path agrees with the exact one, and the fraction of the bf16 arithmetic floor the fast
+encoder reaches. Synthetic weights cost exactly what the real ones do; `--synthetic` uses them
+only when asked (timings are then real, agreement figures are indicative only).
 """
 
 from __future__ import annotations
@@ -14,46 +17,86 @@ import torch
 
 from .common import CommandError, read_rgb
 
+DEFAULT_IMAGES = Path(__file__).resolve().parents[2] / "test" / "data" / "images"
+
 
 def register(sub: argparse._SubParsersAction) -> None:
-    from ..predictor import DEVICES, PRECISIONS
+    from ..runtime import DEVICES
 
-    p = sub.add_parser("bench", help="time the predictor on this machine", description=__doc__)
+    p = sub.add_parser("bench", help="time and compare the exact and fast paths", description=__doc__)
     source = p.add_mutually_exclusive_group(required=True)
     source.add_argument("--checkpoint", help="3DOI checkpoint to time")
-    source.add_argument("--synthetic", action="store_true", help="time a synthetic ViT-B checkpoint written to a temporary folder")
-    p.add_argument("--image", default=None, help="photo to run on (default: the first test photo)")
+    source.add_argument("--synthetic", action="store_true", help="a synthetic ViT-B checkpoint written to a temporary folder")
+    p.add_argument("--images", default=str(DEFAULT_IMAGES), help="folder of photos (default: the repository's test photos)")
     p.add_argument("--device", default="cpu", choices=DEVICES)
-    p.add_argument("--precision", default="fp32", choices=PRECISIONS)
+    p.add_argument("--fast", default="auto", choices=("auto", "bf16", "fp16"), help="the fast path's precision (default auto)")
+    p.add_argument("--points", type=int, default=5, help="query points per photo for the agreement figures (default 5)")
     p.add_argument("--repeats", type=int, default=3, help="timed runs per stage (default 3)")
+    p.add_argument("--skip-memory", action="store_true", help="do not start the two child processes that measure peak memory")
     p.set_defaults(run=run)
 
 
-def default_image() -> Path:
-    return Path(__file__).resolve().parents[2] / "test" / "data" / "images" / "AR_0Mi_dDnmF2Y_6_2610_15.jpg"
+def _photos(folder: Path) -> list[Path]:
+    photos = sorted(p for p in folder.glob("*") if p.suffix.lower() in {".jpg", ".jpeg", ".png"}) if folder.is_dir() else []
+    if not photos:
+        raise CommandError(f"{folder}: no .jpg/.png photos (pass --images)")
+    return photos
 
 
 def run(args: argparse.Namespace) -> int:
-    from ..benchmark import Row, cpu_model, format_table, peak_rss_mib, query_points, timed
+    from .. import benchmark as bm
     from ..checkpoint import make_test_checkpoint
     from ..predictor import Predictor
 
-    image = Path(args.image) if args.image else default_image()
-    if not image.is_file():
-        raise CommandError(f"{image}: no such image (pass --image)")
-    rgb = read_rgb(image)
+    paths = _photos(Path(args.images))
+    photos = [read_rgb(p) for p in paths]
     with tempfile.TemporaryDirectory() as tmp:
-        checkpoint = args.checkpoint or make_test_checkpoint(Path(tmp) / "synthetic_vit_b.pth")
+        checkpoint = Path(args.checkpoint) if args.checkpoint else make_test_checkpoint(Path(tmp) / "synthetic_vit_b.pth")
         start = time.perf_counter()
-        predictor = Predictor.from_checkpoint(checkpoint, device=args.device, precision=args.precision)
-        rows = [Row("load checkpoint", [time.perf_counter() - start], peak_rss_mib())]
-    predictor.set_image(rgb)  # warm-up
-    rows.append(Row("set_image (encode + depth)", timed(lambda: predictor.set_image(rgb), args.repeats), peak_rss_mib()))
-    for n in (1, 5, 15):
-        points = query_points(rgb, n)
-        predictor.predict(points)
-        rows.append(Row(f"predict, {n} point{'s' if n > 1 else ''}", timed(lambda: predictor.predict(points), args.repeats), peak_rss_mib()))
-    print(f"machine: {cpu_model()}, torch {torch.__version__}, {torch.get_num_threads()} threads")
-    print(f"model: {predictor.net.encoder_config.name}, device {predictor.device}, precision {predictor.precision}, image {rgb.shape[1]}x{rgb.shape[0]}")
-    print(format_table(["stage", "median s", "min s", "runs", "peak RSS MiB"], [r.cells() for r in rows]))
+        exact = Predictor.from_checkpoint(checkpoint, device=args.device, precision="fp32")
+        load_s = time.perf_counter() - start
+        fast = Predictor.from_checkpoint(checkpoint, device=args.device, precision=args.fast)
+        if fast.precision == "fp32":
+            raise CommandError("this device has no fast path (no AMX bf16, no CUDA): only fp32 runs here")
+        memory = {} if args.skip_memory else {p: bm.peak_memory_of_path(checkpoint, p, paths[0], args.device) for p in ("fp32", fast.precision)}
+
+        timed = photos[0]
+        t_exact = bm.time_path(exact, timed, args.repeats)
+        t_fast = bm.time_path(fast, timed, args.repeats)
+        agreement = bm.fidelity(exact, fast, photos, args.points)
+        flops = bm.encoder_flops(fast, timed)
+        rate = bm.bf16_gemm_rate()
+
+    print(f"machine: {bm.cpu_model()}; torch {torch.__version__}; exact: {exact.describe()}; fast: {fast.describe()}")
+    print(f"photo timed: {paths[0].name} ({timed.shape[1]}x{timed.shape[0]}); checkpoint load {load_s:.2f} s; median of {args.repeats} runs\n")
+    rows = []
+    for name, attr, target_exact, target_fast in (
+        ("image encoding (set_image)", "encode", "<= 5.0", "<= 1.0"),
+        ("decode, per query", "decode_per_query", "", ""),
+        ("postprocess, 5 queries", "postprocess", "", ""),
+        ("5 queries on an encoded image", "five_queries", "<= 0.150", "<= 0.100"),
+        ("whole predict, 5 queries", "whole_five", "<= 5.5", "<= 1.3"),
+        ("predict, 1 query", "predict_1", "", ""),
+        ("predict, 15 queries", "predict_15", "", ""),
+    ):
+        e, f = getattr(t_exact, attr), getattr(t_fast, attr)
+        rows.append([name, f"{e:.3f}", f"{f:.3f}", f"{f / e:.2f}", target_exact, target_fast])
+    if memory:
+        rows.append(["peak RSS MiB (own process)", f"{memory['fp32']:.0f}", f"{memory[fast.precision]:.0f}", f"{memory[fast.precision] / memory['fp32']:.2f}", "<= 2500", "<= 2500"])
+    print(bm.format_table(["stage (seconds)", "exact fp32", f"fast {fast.precision}", "fast/exact", "target exact", "target fast"], rows))
+
+    print(f"\nfast vs exact on {agreement.queries} queries ({args.points} per photo, {len(photos)} photos):")
+    fid_rows = [
+        ["mask IoU, mean", f"{agreement.mask_iou_mean:.4f}", ">= 0.98"],
+        ["mask IoU, min", f"{agreement.mask_iou_min:.4f}", ">= 0.95"],
+        *[[f"same {head} class", f"{100 * v:.1f}%", ">= 98%"] for head, v in agreement.argmax_agreement.items()],
+        ["affordance SIM, mean", f"{agreement.affordance_sim_mean:.4f}", ">= 0.95"],
+        ["axis EA-score, mean", f"{agreement.axis_ea_mean:.4f}", ">= 0.95"],
+        ["depth relative error", f"{100 * agreement.depth_relative_error:.2f}%", "<= 2%"],
+    ]
+    print(bm.format_table(["agreement", "value", "target"], fid_rows))
+
+    floor = flops / (rate * 1e9)
+    print(f"\nbf16 floor: {flops / 1e9:.0f} GFLOP of matrix products per encoding / {rate:.0f} GFLOP/s bf16 GEMM measured now "
+          f"= {floor:.3f} s; the fast encoding takes {t_fast.encode:.3f} s: {100 * floor / t_fast.encode:.0f}% of the floor")
     return 0

@@ -38,8 +38,8 @@ def read_rgb(path: str | Path) -> np.ndarray:
 
 def add_model_args(parser: argparse.ArgumentParser) -> None:
     """--checkpoint, --device, --precision: how every model-running command chooses its model."""
-    from ..predictor import DEVICES, PRECISIONS
+    from ..runtime import DEVICES, PRECISIONS
 
     parser.add_argument("--checkpoint", required=True, help="3DOI checkpoint (.pth as released, state dict, or .safetensors)")
     parser.add_argument("--device", default="cpu", choices=DEVICES, help="where to run (default: cpu)")
-    parser.add_argument("--precision", default="fp32", choices=PRECISIONS, help="arithmetic (default: fp32)")
+    parser.add_argument("--precision", default="auto", choices=PRECISIONS, help="auto (default): bf16 on AMX/CUDA, else fp32; fp32 is the exact path")

@@ -26,56 +26,91 @@ def relative_position_table(size: int, rel_pos: torch.Tensor) -> torch.Tensor:
     return rel_pos[coords[:, None] - coords[None, :] + (size - 1)]
 
 
-def decomposed_rel_pos_bias(
+def rel_pos_terms(
     q: torch.Tensor, rel_pos_h: torch.Tensor, rel_pos_w: torch.Tensor, size: tuple[int, int]
-) -> torch.Tensor:
-    """Bias (B, h*w, h*w) added to the attention logits: q . R_h[row offset] + q . R_w[col offset].
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The two factors of the decomposed relative-position bias (MViTv2/SAM).
 
-    `q` is the unscaled query (B, h*w, C), as in MViTv2/SAM.
+    For queries q (..., h*w, C), unscaled, returns rel_h (..., h*w, h) and rel_w (..., h*w, w) with
+    bias[i, j] = rel_h[i, row(j)] + rel_w[i, col(j)]: q_i . R_h[row(i) - row(j)] + q_i . R_w[col(i) - col(j)].
     """
     h, w = size
-    table_h = relative_position_table(h, rel_pos_h)
-    table_w = relative_position_table(w, rel_pos_w)
-    batch, _, dim = q.shape
-    r_q = q.reshape(batch, h, w, dim)
-    rel_h = torch.einsum("bhwc,hkc->bhwk", r_q, table_h)
-    rel_w = torch.einsum("bhwc,wkc->bhwk", r_q, table_w)
-    return (rel_h[:, :, :, :, None] + rel_w[:, :, :, None, :]).reshape(batch, h * w, h * w)
+    grid = q.reshape(*q.shape[:-2], h, w, q.shape[-1])
+    table_h = relative_position_table(h, rel_pos_h).to(q.dtype)
+    table_w = relative_position_table(w, rel_pos_w).to(q.dtype)
+    rel_h = torch.einsum("...hwc,hkc->...hwk", grid, table_h).reshape(*q.shape[:-1], h)
+    rel_w = torch.einsum("...hwc,wkc->...hwk", grid, table_w).reshape(*q.shape[:-1], w)
+    return rel_h, rel_w
+
+
+# Query rows per fused-attention call in global blocks: bounds the materialised bias to
+# heads x 1024 x 4096 values (200 MB in fp32) instead of the authors' heads x 4096 x 4096.
+QUERY_CHUNK = 1024
+
+
+def biased_attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, rel_h: torch.Tensor, rel_w: torch.Tensor) -> torch.Tensor:
+    """softmax(q k^T / sqrt(d) + bias) v with the decomposed bias as an additive mask.
+
+    q, k, v are (B, heads, L, d). The fused kernel never materialises the softmax; the bias is
+    built one chunk of query rows at a time into one reused buffer.
+    """
+    length = q.shape[-2]
+    out = torch.empty_like(q)
+    buffer = q.new_empty((*rel_h.shape[:-2], min(QUERY_CHUNK, length), rel_h.shape[-1], rel_w.shape[-1]))
+    for start in range(0, length, QUERY_CHUNK):
+        rows = slice(start, min(start + QUERY_CHUNK, length))
+        bias = buffer[..., : rows.stop - rows.start, :, :]
+        torch.add(rel_h[..., rows, :, None], rel_w[..., rows, None, :], out=bias)
+        out[..., rows, :] = F.scaled_dot_product_attention(q[..., rows, :], k, v, attn_mask=bias.flatten(-2))
+    return out
 
 
 class Attention(nn.Module):
-    """Multi-head self-attention over a (B, H, W, C) token grid with relative-position bias."""
+    """Multi-head self-attention over a (B, H, W, C) token grid with relative-position bias,
+    windowed (`window` > 0, SAM's non-global blocks) or global."""
 
-    def __init__(self, dim: int, num_heads: int, input_size: tuple[int, int]) -> None:
+    def __init__(self, dim: int, num_heads: int, input_size: tuple[int, int], window: int = 0) -> None:
         super().__init__()
         self.num_heads = num_heads
         head_dim = dim // num_heads
-        self.scale = head_dim**-0.5
         self.qkv = nn.Linear(dim, dim * 3, bias=True)
         self.proj = nn.Linear(dim, dim)
         self.rel_pos_h = nn.Parameter(torch.zeros(2 * input_size[0] - 1, head_dim))
         self.rel_pos_w = nn.Parameter(torch.zeros(2 * input_size[1] - 1, head_dim))
+        self.window = window
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        batch, h, w, _ = x.shape
-        qkv = self.qkv(x).reshape(batch, h * w, 3, self.num_heads, -1).permute(2, 0, 3, 1, 4)
-        q, k, v = qkv.reshape(3, batch * self.num_heads, h * w, -1).unbind(0)
-        attn = (q * self.scale) @ k.transpose(-2, -1)
-        attn = attn + decomposed_rel_pos_bias(q, self.rel_pos_h, self.rel_pos_w, (h, w))
-        attn = attn.softmax(dim=-1)
-        out = (attn @ v).view(batch, self.num_heads, h, w, -1).permute(0, 2, 3, 1, 4).reshape(batch, h, w, -1)
+        """Normalised tokens (B, H, W, C) -> attention output (B, H, W, C), before the residual,
+        computed in the dtype of the weights (see `set_compute_dtype`)."""
+        h, w = x.shape[1], x.shape[2]
+        qkv = self.qkv(x.to(self.qkv.weight.dtype))
+        if self.window:
+            # The padded tokens are zeros, so their q, k, v are the qkv bias: fill them in
+            # directly rather than running the projection on them.
+            qkv, padded = window_partition(qkv, self.window, fill=self.qkv.bias)
+        out = self._attend(qkv)
+        if self.window:
+            out = window_unpartition(out, self.window, padded, (h, w))
         return self.proj(out)
 
+    def _attend(self, qkv: torch.Tensor) -> torch.Tensor:
+        batch, gh, gw, _ = qkv.shape
+        q, k, v = qkv.reshape(batch, gh * gw, 3, self.num_heads, -1).permute(2, 0, 3, 1, 4).unbind(0)
+        rel_h, rel_w = rel_pos_terms(q, self.rel_pos_h, self.rel_pos_w, (gh, gw))
+        out = biased_attention(q, k, v, rel_h, rel_w)
+        return out.transpose(1, 2).reshape(batch, gh, gw, -1)
 
-def window_partition(x: torch.Tensor, window: int) -> tuple[torch.Tensor, tuple[int, int]]:
-    """Split (B, H, W, C) into (B * n_windows, window, window, C), zero-padding H and W up to a
-    multiple of `window`. The padded tokens are attended to, exactly as in the released model."""
+
+def window_partition(x: torch.Tensor, window: int, fill: torch.Tensor | None = None) -> tuple[torch.Tensor, tuple[int, int]]:
+    """Split (B, H, W, C) into (B * n_windows, window, window, C), padding H and W up to a
+    multiple of `window` with zeros or the per-channel `fill`. The padded tokens are attended
+    to, exactly as in the released model."""
     batch, h, w, c = x.shape
-    pad_h = (window - h % window) % window
-    pad_w = (window - w % window) % window
-    if pad_h or pad_w:
-        x = F.pad(x, (0, 0, 0, pad_w, 0, pad_h))
-    hp, wp = h + pad_h, w + pad_w
+    hp, wp = -(-h // window) * window, -(-w // window) * window
+    if (hp, wp) != (h, w):
+        padded = x.new_zeros((batch, hp, wp, c)) if fill is None else fill.to(x.dtype).expand(batch, hp, wp, c).clone()
+        padded[:, :h, :w] = x
+        x = padded
     x = x.view(batch, hp // window, window, wp // window, window, c)
     return x.permute(0, 1, 3, 2, 4, 5).reshape(-1, window, window, c), (hp, wp)
 
@@ -87,7 +122,7 @@ def window_unpartition(windows: torch.Tensor, window: int, padded: tuple[int, in
     batch = windows.shape[0] // ((hp // window) * (wp // window))
     x = windows.view(batch, hp // window, wp // window, window, window, -1)
     x = x.permute(0, 1, 3, 2, 4, 5).reshape(batch, hp, wp, -1)
-    return x[:, :h, :w, :].contiguous()
+    return x[:, :h, :w, :]
 
 
 class Block(nn.Module):
@@ -97,21 +132,12 @@ class Block(nn.Module):
         super().__init__()
         self.norm1 = nn.LayerNorm(dim, eps=1e-6)
         size = (window, window) if window > 0 else (grid, grid)
-        self.attn = Attention(dim, num_heads, size)
+        self.attn = Attention(dim, num_heads, size, window)
         self.norm2 = nn.LayerNorm(dim, eps=1e-6)
         self.mlp = MLPBlock(dim, int(dim * mlp_ratio), nn.GELU)
-        self.window = window
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        shortcut = x
-        x = self.norm1(x)
-        if self.window > 0:
-            h, w = x.shape[1], x.shape[2]
-            x, padded = window_partition(x, self.window)
-            x = window_unpartition(self.attn(x), self.window, padded, (h, w))
-        else:
-            x = self.attn(x)
-        x = shortcut + x
+        x = x + self.attn(self.norm1(x))
         return x + self.mlp(self.norm2(x))
 
 
@@ -154,7 +180,22 @@ class ImageEncoderViT(nn.Module):
         )
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        x = self.patch_embed(x) + self.pos_embed
+        """The residual stream stays float32; each layer computes in its weights' dtype."""
+        x = self.patch_embed(x.to(self.patch_embed.proj.weight.dtype)) + self.pos_embed
         for block in self.blocks:
             x = block(x)
-        return self.neck(x.permute(0, 3, 1, 2))
+        x = x.permute(0, 3, 1, 2)
+        for layer in self.neck:
+            x = layer(x.to(layer.weight.dtype))
+        return x
+
+
+def set_compute_dtype(encoder: ImageEncoderViT, dtype: torch.dtype) -> None:
+    """Store the encoder's matrix weights (linear and conv) in `dtype`, once.
+
+    Matrix products then run in that dtype (bf16 on AMX, fp16/bf16 on CUDA) without re-casting
+    the weights at every call, while norms, position tables and the residual stream stay float32.
+    """
+    for module in encoder.modules():
+        if isinstance(module, (nn.Linear, nn.Conv2d)):
+            module.to(dtype)

@@ -18,6 +18,14 @@ from .mask_decoder import MaskDecoder
 from .prompt_encoder import PromptEncoder
 
 
+@dataclass(frozen=True)
+class ImageContext:
+    """What every query on one image shares, computed once per image."""
+
+    embedding: torch.Tensor  # (1, 256, 64, 64) image encoder output
+    positions: torch.Tensor  # (1, 256, 64, 64) dense positional encoding of the embedding grid
+
+
 @dataclass
 class QueryOutputs:
     """Raw network outputs for N queries on one image (low-resolution maps, head logits)."""
@@ -43,26 +51,25 @@ class ThreeDOINet(nn.Module):
         self.depth_decoder = MaskDecoder(DECODER_DIM)
         self.depth_query = nn.Embedding(2, DECODER_DIM)
 
-    def encode(self, image: torch.Tensor) -> torch.Tensor:
-        """(1, 3, 1024, 1024) normalised, padded image -> (1, 256, 64, 64) embedding."""
-        return self.image_encoder(image)
+    def encode(self, image: torch.Tensor) -> ImageContext:
+        """(1, 3, 1024, 1024) normalised, padded image -> its embedding and grid positions."""
+        return ImageContext(embedding=self.image_encoder(image), positions=self.prompt_encoder.dense_pe())
 
-    def decode_depth(self, embedding: torch.Tensor) -> torch.Tensor:
+    def decode_depth(self, context: ImageContext) -> torch.Tensor:
         """(1, 256, 256) low-resolution relative depth, prompted by the learned depth query."""
         sparse = self.depth_query.weight.unsqueeze(0)
-        dense = torch.zeros_like(embedding)
-        return self.depth_decoder(embedding, self.prompt_encoder.dense_pe(), sparse, dense).low_res_logits
+        dense = torch.zeros_like(context.embedding)
+        return self.depth_decoder(context.embedding, context.positions, sparse, dense).low_res_logits
 
-    def decode_queries(self, embedding: torch.Tensor, points: torch.Tensor) -> QueryOutputs:
+    def decode_queries(self, context: ImageContext, points: torch.Tensor) -> QueryOutputs:
         """Query points (N, 2), pixels (x, y) of the padded input -> per-query outputs.
 
         The queries form a batch; no query sees another, so results do not depend on N.
         """
         sparse = self.prompt_encoder.embed_points(points)
         dense = self.prompt_encoder.dense_embedding()
-        pe = self.prompt_encoder.dense_pe()
-        masks = self.mask_decoder(embedding, pe, sparse, dense)
-        affordance = self.affordance_decoder(embedding, pe, sparse, dense)
+        masks = self.mask_decoder(context.embedding, context.positions, sparse, dense)
+        affordance = self.affordance_decoder(context.embedding, context.positions, sparse, dense)
         heads = masks.properties
         return QueryOutputs(
             mask_logits=masks.low_res_logits,

@@ -26,12 +26,69 @@ class Attention(nn.Module):
         b, n, c = x.shape
         return x.reshape(b, n, self.num_heads, c // self.num_heads).transpose(1, 2)
 
+    def _head_weights(self, linear: nn.Linear) -> torch.Tensor:
+        """(heads, head_dim, embedding_dim) view of a projection's weight."""
+        return linear.weight.view(self.num_heads, -1, linear.weight.shape[1])
+
     def forward(self, q: torch.Tensor, k: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+        """Plain attention; batch dimensions broadcast, so image tokens shared by every prompt
+        (batch 1) are projected once."""
         q, k, v = self._heads(self.q_proj(q)), self._heads(self.k_proj(k)), self._heads(self.v_proj(v))
         attn = (q @ k.transpose(-2, -1)) / math.sqrt(q.shape[-1])
         out = attn.softmax(dim=-1) @ v
         b, heads, n, c = out.shape
         return self.out_proj(out.transpose(1, 2).reshape(b, n, heads * c))
+
+    def tokens_to_image(self, tokens: torch.Tensor, image_k: torch.Tensor, image_v: torch.Tensor) -> torch.Tensor:
+        """`forward(tokens, image_k, image_v)` for a few tokens (N, T, C) over many image tokens
+        (N, L, C), without projecting the L image tokens.
+
+        Same result by associativity: (W_k x + b_k) . q = x . (W_k^T q) + b_k . q, and the last
+        term is constant over x so the softmax drops it; the weighted sum of W_v x + b_v is
+        W_v (weighted sum of x) + b_v since the weights sum to one. Costs T * heads dot products
+        per image token instead of two projections of every image token.
+        """
+        n, t, _ = tokens.shape
+        q = self._heads(self.q_proj(tokens))  # (N, heads, T, d)
+        q_in = torch.einsum("nhtd,hdc->nhtc", q, self._head_weights(self.k_proj)).flatten(1, 2)
+        attn = ((q_in @ image_k.transpose(1, 2)) / math.sqrt(q.shape[-1])).softmax(dim=-1)  # (N, heads*T, L)
+        mixed = (attn @ image_v).view(n, self.num_heads, t, -1)  # (N, heads, T, C)
+        out = torch.einsum("nhtc,hdc->nhtd", mixed, self._head_weights(self.v_proj))
+        out = out + self.v_proj.bias.view(self.num_heads, 1, -1)
+        return self.out_proj(out.transpose(1, 2).reshape(n, t, -1))
+
+    def image_to_tokens(self, image_q: torch.Tensor, tokens_k: torch.Tensor, tokens_v: torch.Tensor) -> torch.Tensor:
+        """`forward(image_q, tokens_k, tokens_v)` for many image tokens (N, L, C) over a few tokens
+        (N, T, C), without projecting the L image tokens in or out.
+
+        q . k = x . (W_q^T k) + b_q . k per head, and out_proj(concat_h sum_t a v) equals
+        sum_h sum_t a (W_o^h v) + b_o, so both projections fold into the T * heads token side.
+        """
+        n, length, _ = image_q.shape
+        k = self._heads(self.k_proj(tokens_k))  # (N, heads, T, d)
+        v = self._heads(self.v_proj(tokens_v))
+        t = k.shape[2]
+        k_in = torch.einsum("nhtd,hdc->nhtc", k, self._head_weights(self.q_proj))  # (N, heads, T, C)
+        offset = torch.einsum("nhtd,hd->nht", k, self.q_proj.bias.view(self.num_heads, -1))
+        logits = (image_q @ k_in.flatten(1, 2).transpose(1, 2)).view(n, length, self.num_heads, t) + offset.unsqueeze(1)
+        attn = (logits / math.sqrt(k.shape[-1])).softmax(dim=-1)  # (N, L, heads, T)
+        w_out = self.out_proj.weight.view(self.out_proj.weight.shape[0], self.num_heads, -1)  # (C, heads, d)
+        v_out = torch.einsum("nhtd,chd->nhtc", v, w_out).flatten(1, 2)  # (N, heads*T, C)
+        return attn.flatten(2) @ v_out + self.out_proj.bias
+
+
+def _tokens_to_image(attn: Attention, tokens: torch.Tensor, image_k: torch.Tensor, image_v: torch.Tensor) -> torch.Tensor:
+    """Image tokens shared by all prompts (batch 1) are cheapest projected once; per-prompt
+    image tokens are cheapest never projected."""
+    if image_k.shape[0] == tokens.shape[0]:
+        return attn.tokens_to_image(tokens, image_k, image_v)
+    return attn(tokens, image_k, image_v)
+
+
+def _image_to_tokens(attn: Attention, image_q: torch.Tensor, tokens_k: torch.Tensor, tokens_v: torch.Tensor) -> torch.Tensor:
+    if image_q.shape[0] == tokens_k.shape[0]:
+        return attn.image_to_tokens(image_q, tokens_k, tokens_v)
+    return attn(image_q, tokens_k, tokens_v)
 
 
 class TwoWayAttentionBlock(nn.Module):
@@ -59,11 +116,11 @@ class TwoWayAttentionBlock(nn.Module):
         queries = self.norm1(queries)
 
         k = keys + key_pe
-        queries = self.norm2(queries + self.cross_attn_token_to_image(queries + query_pe, k, keys))
+        queries = self.norm2(queries + _tokens_to_image(self.cross_attn_token_to_image, queries + query_pe, k, keys))
         queries = self.norm3(queries + self.mlp(queries))
 
         q = queries + query_pe
-        keys = self.norm4(keys + self.cross_attn_image_to_token(k, q, queries))
+        keys = self.norm4(keys + _image_to_tokens(self.cross_attn_image_to_token, k, q, queries))
         return queries, keys
 
 
@@ -80,11 +137,14 @@ class TwoWayTransformer(nn.Module):
         self.norm_final_attn = nn.LayerNorm(embedding_dim)
 
     def forward(self, image_embedding: torch.Tensor, image_pe: torch.Tensor, point_embedding: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """image (B, C, h, w), positions (B, C, h, w), tokens (B, T, C) -> tokens, image tokens (B, h*w, C)."""
+        """image (1 or B, C, h, w), positions (1, C, h, w), tokens (B, T, C) -> tokens (B, T, C),
+        image tokens (B, h*w, C). An image batch of 1 is shared by all B prompts until the first
+        layer makes the image tokens prompt-specific."""
         keys = image_embedding.flatten(2).permute(0, 2, 1)
         key_pe = image_pe.flatten(2).permute(0, 2, 1)
         queries = point_embedding
         for layer in self.layers:
             queries, keys = layer(queries, keys, point_embedding, key_pe)
-        attn_out = self.final_attn_token_to_image(queries + point_embedding, keys + key_pe, keys)
+        keys = keys.expand(queries.shape[0], -1, -1)
+        attn_out = _tokens_to_image(self.final_attn_token_to_image, queries + point_embedding, keys + key_pe, keys)
         return self.norm_final_attn(queries + attn_out), keys

@@ -1,0 +1,90 @@
+"""The fast path (bf16, fp16) runs the same code as the exact one, on the CPU here and on CUDA."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from threedoi_ros import Predictor
+from threedoi_ros.benchmark import compare, encoder_flops
+from threedoi_ros.runtime import configure, cpu_has_amx_bf16, keep_freed_memory, physical_cores, resolve_precision
+
+from conftest import PHOTOS
+
+THREEDOI = str(Path(sys.executable).parent / "threedoi")
+
+
+@pytest.fixture(scope="module")
+def photo(photos):
+    return photos["EK_0056_P04_121_frame_0000018401.jpg"]
+
+
+@pytest.mark.parametrize("precision", ["bf16", "fp16"])
+def test_low_precision_encoder_agrees_with_fp32(tiny_checkpoint, tiny_predictor, photo, precision):
+    """fp16 on the CPU exercises exactly the code CUDA runs (weights cast once, fp32 residual)."""
+    fast = Predictor.from_checkpoint(tiny_checkpoint, precision=precision)
+    assert fast.precision == precision and "fast path" in fast.describe()
+    encoder = fast.net.image_encoder
+    assert encoder.blocks[0].attn.qkv.weight.dtype == encoder.neck[0].weight.dtype == fast.runtime.dtype
+    assert encoder.blocks[0].norm1.weight.dtype == torch.float32 and encoder.pos_embed.dtype == torch.float32
+    assert fast.net.mask_decoder.iou_token.weight.dtype == torch.float32  # decoders stay exact
+
+    points = np.array([[100.0, 100.0], [960.0, 540.0], [1500.0, 900.0], [40.0, 1000.0]])
+    exact_results = tiny_predictor.predict_image(photo, points)
+    fast_results = fast.predict_image(photo, points)
+    assert fast._context.embedding.dtype == torch.float32
+    rel = np.abs(fast.depth - tiny_predictor.depth).sum() / np.abs(tiny_predictor.depth).sum()
+    assert rel < 0.05
+    figures = compare(exact_results, fast_results)
+    assert figures["iou"].min() > 0.9 and figures["sim"].min() > 0.9
+    for r in fast_results:
+        assert np.isfinite(r.mask_logits).all() and np.isfinite(r.affordance).all()
+
+
+def test_exact_path_is_unchanged_by_the_fast_one(tiny_checkpoint, tiny_predictor, photo):
+    """Loading a fast predictor does not touch another predictor's (exact) weights."""
+    before = tiny_predictor.predict_image(photo, [[500.0, 500.0]])[0]
+    Predictor.from_checkpoint(tiny_checkpoint, precision="bf16")
+    after = tiny_predictor.predict_image(photo, [[500.0, 500.0]])[0]
+    np.testing.assert_array_equal(before.mask_logits, after.mask_logits)
+    assert tiny_predictor.precision == "fp32" and "exact path" in tiny_predictor.describe()
+
+
+def test_auto_precision_follows_the_hardware():
+    assert resolve_precision("auto", torch.device("cpu")) == ("bf16" if cpu_has_amx_bf16() else "fp32")
+    assert resolve_precision("fp32", torch.device("cpu")) == "fp32"
+    with pytest.raises(ValueError, match="precision"):
+        resolve_precision("int8", torch.device("cpu"))
+
+
+def test_threads_default_to_physical_cores():
+    runtime = configure("cpu", "fp32")
+    assert runtime.threads == physical_cores() == torch.get_num_threads()
+    assert configure("cpu", "fp32", threads=1).threads == 1 and torch.get_num_threads() == 1
+    configure("cpu", "fp32")
+    with pytest.raises(ValueError, match="threads"):
+        configure("cpu", "fp32", threads=0)
+
+
+def test_allocator_tuning_applies_on_glibc():
+    assert keep_freed_memory() is True
+
+
+def test_stage_times_are_recorded(tiny_predictor, photo):
+    tiny_predictor.set_image(photo)
+    tiny_predictor.predict([[1.0, 2.0], [3.0, 4.0]])
+    t = tiny_predictor.timings
+    assert t.encode > 0 and t.decode > 0 and t.postprocess > 0 and t.queries == 2
+
+
+def test_flop_count_includes_attention(tiny_predictor, photo):
+    """ViT counts: the matrix products of the tiny encoder plus its attention (which torch's own
+    counter misses on the CPU)."""
+    flops = encoder_flops(tiny_predictor, photo)
+    attention_global = 2 * 1 * 2 * 4096 * 4096 * (32 + 32)
+    assert flops > attention_global
