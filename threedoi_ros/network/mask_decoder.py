@@ -76,29 +76,44 @@ class MaskDecoder(nn.Module):
         hs, keys = self.transformer(src, image_pe, tokens)
         mask_token_out = hs[:, 1, :]  # mask token 0: the single-mask output
 
-        upscaled = self.upscale(keys.reshape(n, h, w, c))  # (N, 4h, 4w, C/8)
         hyper = self.output_hypernetworks_mlps[0](mask_token_out)
-        logits = (upscaled.flatten(1, 2) @ hyper.unsqueeze(-1)).reshape(n, 4 * h, 4 * w)
+        logits = self.mask_logits(keys.reshape(n, h, w, c), hyper)
         properties = {name: getattr(self, name)(mask_token_out) for name in self.property_names}
         return DecoderOutput(low_res_logits=logits, properties=properties)
 
-    def upscale(self, x: torch.Tensor) -> torch.Tensor:
-        """`output_upscaling` on channels-last image tokens (N, h, w, C) -> (N, 4h, 4w, C/8).
+    def mask_logits(self, keys: torch.Tensor, hyper: torch.Tensor) -> torch.Tensor:
+        """(N, h, w, C) image tokens and (N, C/8) hypernetwork vectors -> (N, 4h, 4w) logits:
+        `output_upscaling`, then the dot product with the hypernetwork vector at every pixel.
 
         The transposed convolutions have kernel = stride = 2, so each output pixel comes from one
-        input pixel: each is one matrix product and a pixel shuffle, and the channel LayerNorm is a
-        plain LayerNorm over the last axis. Same arithmetic as the Sequential, without its slow
-        transposed-convolution kernel.
+        input pixel: each is one matrix product and the channel LayerNorm is a LayerNorm over the
+        last axis. Running that per chunk of tokens keeps the 4x and 16x larger intermediates in
+        cache, and only the one-channel logits are shuffled into place. Same arithmetic as the
+        Sequential, without its slow transposed-convolution kernel.
         """
         up1, norm, act1, up2, act2 = self.output_upscaling
-        x = act1(F.layer_norm(_deconv2x2(x, up1), norm.weight.shape, norm.weight, norm.bias, norm.eps))
-        return act2(_deconv2x2(x, up2))
+        w1, b1 = _deconv_matrix(up1)
+        w2, b2 = _deconv_matrix(up2)
+        n, h, w, c = keys.shape
+        tokens = keys.reshape(n, h * w, c)
+        out = keys.new_empty((n, h * w, 16))  # per token: (a, b, c, d) offsets of its 4x4 pixels
+        for i in range(n):
+            for start in range(0, h * w, UPSCALE_CHUNK):
+                x = tokens[i, start:start + UPSCALE_CHUNK]
+                y = torch.addmm(b1, x, w1).view(-1, up1.weight.shape[1])  # rows: (token, a, b)
+                y = act1(F.layer_norm(y, norm.weight.shape, norm.weight, norm.bias, norm.eps))
+                z = act2(torch.addmm(b2, y, w2).view(-1, up2.weight.shape[1]))  # rows: (token, a, b, c, d)
+                out[i, start:start + x.shape[0]] = (z @ hyper[i]).view(x.shape[0], 16)
+        logits = out.view(n, h, w, 2, 2, 2, 2)  # pixel (4y + 2a + c, 4x + 2b + d) is [y, x, a, b, c, d]
+        return logits.permute(0, 1, 3, 5, 2, 4, 6).reshape(n, 4 * h, 4 * w)
 
 
-def _deconv2x2(x: torch.Tensor, conv: nn.ConvTranspose2d) -> torch.Tensor:
-    """ConvTranspose2d(kernel 2, stride 2) on (N, h, w, C_in) -> (N, 2h, 2w, C_out)."""
-    n, h, w, _ = x.shape
-    c_out = conv.weight.shape[1]
-    y = x @ conv.weight.flatten(1)  # weight (C_in, C_out, 2, 2) -> (C_in, C_out*4)
-    y = y.view(n, h, w, c_out, 2, 2).permute(0, 1, 4, 2, 5, 3).reshape(n, 2 * h, 2 * w, c_out)
-    return y + conv.bias
+# Tokens per step of the upscaling: its 16x larger last intermediate then stays near 1 MB.
+UPSCALE_CHUNK = 512
+
+
+def _deconv_matrix(conv: nn.ConvTranspose2d) -> tuple[torch.Tensor, torch.Tensor]:
+    """ConvTranspose2d(kernel 2, stride 2) as a (C_in, 4 C_out) matrix and bias: output column
+    (dy, dx, c) is channel c of the output pixel at offset (dy, dx) in its 2x2 block."""
+    weight = conv.weight.permute(0, 2, 3, 1)  # (C_in, C_out, 2, 2) -> (C_in, dy, dx, C_out)
+    return weight.reshape(weight.shape[0], -1), conv.bias.repeat(4)

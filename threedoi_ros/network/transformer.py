@@ -58,23 +58,25 @@ class Attention(nn.Module):
         return self.out_proj(out.transpose(1, 2).reshape(n, t, -1))
 
     def image_to_tokens(self, image_q: torch.Tensor, tokens_k: torch.Tensor, tokens_v: torch.Tensor) -> torch.Tensor:
-        """`forward(image_q, tokens_k, tokens_v)` for many image tokens (N, L, C) over a few tokens
-        (N, T, C), without projecting the L image tokens in or out.
+        """`forward(image_q, tokens_k, tokens_v)` for many image tokens (N or 1, L, C) over a few
+        tokens (N, T, C), without projecting the L image tokens in or out (every prompt gets its own
+        output, so projecting it would cost L per prompt even for shared image tokens).
 
         q . k = x . (W_q^T k) + b_q . k per head, and out_proj(concat_h sum_t a v) equals
         sum_h sum_t a (W_o^h v) + b_o, so both projections fold into the T * heads token side.
         """
-        n, length, _ = image_q.shape
+        n, length = tokens_k.shape[0], image_q.shape[1]
         k = self._heads(self.k_proj(tokens_k))  # (N, heads, T, d)
         v = self._heads(self.v_proj(tokens_v))
         t = k.shape[2]
-        k_in = torch.einsum("nhtd,hdc->nhtc", k, self._head_weights(self.q_proj))  # (N, heads, T, C)
-        offset = torch.einsum("nhtd,hd->nht", k, self.q_proj.bias.view(self.num_heads, -1))
-        logits = (image_q @ k_in.flatten(1, 2).transpose(1, 2)).view(n, length, self.num_heads, t) + offset.unsqueeze(1)
-        attn = (logits / math.sqrt(k.shape[-1])).softmax(dim=-1)  # (N, L, heads, T)
+        k_in = torch.einsum("nhtd,hdc->nhtc", k, self._head_weights(self.q_proj)).flatten(1, 2)  # (N, heads*T, C)
+        offset = torch.einsum("nhtd,hd->nht", k, self.q_proj.bias.view(self.num_heads, -1)).reshape(n, -1, 1)
+        logits = (k_in @ image_q.transpose(1, 2) + offset).view(n, self.num_heads, t, length)
+        # softmax over the T tokens along dim -2: a last axis of length T would be far slower
+        attn = (logits / math.sqrt(k.shape[-1])).softmax(dim=-2).view(n, -1, length)  # (N, heads*T, L)
         w_out = self.out_proj.weight.view(self.out_proj.weight.shape[0], self.num_heads, -1)  # (C, heads, d)
         v_out = torch.einsum("nhtd,chd->nhtc", v, w_out).flatten(1, 2)  # (N, heads*T, C)
-        return attn.flatten(2) @ v_out + self.out_proj.bias
+        return attn.transpose(1, 2) @ v_out + self.out_proj.bias
 
 
 def _tokens_to_image(attn: Attention, tokens: torch.Tensor, image_k: torch.Tensor, image_v: torch.Tensor) -> torch.Tensor:
@@ -83,12 +85,6 @@ def _tokens_to_image(attn: Attention, tokens: torch.Tensor, image_k: torch.Tenso
     if image_k.shape[0] == tokens.shape[0]:
         return attn.tokens_to_image(tokens, image_k, image_v)
     return attn(tokens, image_k, image_v)
-
-
-def _image_to_tokens(attn: Attention, image_q: torch.Tensor, tokens_k: torch.Tensor, tokens_v: torch.Tensor) -> torch.Tensor:
-    if image_q.shape[0] == tokens_k.shape[0]:
-        return attn.image_to_tokens(image_q, tokens_k, tokens_v)
-    return attn(image_q, tokens_k, tokens_v)
 
 
 class TwoWayAttentionBlock(nn.Module):
@@ -120,7 +116,7 @@ class TwoWayAttentionBlock(nn.Module):
         queries = self.norm3(queries + self.mlp(queries))
 
         q = queries + query_pe
-        keys = self.norm4(keys + _image_to_tokens(self.cross_attn_image_to_token, k, q, queries))
+        keys = self.norm4(keys + self.cross_attn_image_to_token.image_to_tokens(k, q, queries))
         return queries, keys
 
 
@@ -140,8 +136,9 @@ class TwoWayTransformer(nn.Module):
         """image (1 or B, C, h, w), positions (1, C, h, w), tokens (B, T, C) -> tokens (B, T, C),
         image tokens (B, h*w, C). An image batch of 1 is shared by all B prompts until the first
         layer makes the image tokens prompt-specific."""
-        keys = image_embedding.flatten(2).permute(0, 2, 1)
-        key_pe = image_pe.flatten(2).permute(0, 2, 1)
+        # token-major and contiguous: every later op on the 4096 image tokens streams through memory
+        keys = image_embedding.flatten(2).transpose(1, 2).contiguous()
+        key_pe = image_pe.flatten(2).transpose(1, 2).contiguous()
         queries = point_embedding
         for layer in self.layers:
             queries, keys = layer(queries, keys, point_embedding, key_pe)
