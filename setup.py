@@ -9,7 +9,7 @@ PACKAGE = "threedoi_ros"
 setup(
     name=PACKAGE,
     version="0.1.0",
-    packages=find_packages(include=[PACKAGE, f"{PACKAGE}.*", "msg_adapters", "msg_adapters.*", "bags", "bags.*"]),
+    packages=find_packages(include=[PACKAGE, f"{PACKAGE}.*", "msg_adapters", "msg_adapters.*", "nodes", "nodes.*", "bags", "bags.*"]),
     data_files=[
         ("share/ament_index/resource_index/packages", [f"resource/{PACKAGE}"]),
         (f"share/{PACKAGE}", ["package.xml"]),
@@ -24,6 +24,7 @@ setup(
     entry_points={
         "console_scripts": [
             "threedoi = threedoi_ros.cli:main",
+            "interaction_node = nodes.interaction_node:main",
         ],
     },
 )

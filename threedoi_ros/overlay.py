@@ -10,6 +10,7 @@ from collections.abc import Sequence
 import cv2
 import numpy as np
 
+from .postprocess import resize_maps
 from .results import QueryResult
 
 # Distinct BGR colours, one per query (cycled beyond ten).
@@ -31,21 +32,31 @@ def describe(result: QueryResult) -> str:
     return ", ".join(parts)
 
 
-def _heat(affordance: np.ndarray, size: tuple[int, int]) -> np.ndarray:
-    return cv2.resize(affordance, (size[1], size[0]), interpolation=cv2.INTER_LINEAR)
+def affordance_at_input(results: Sequence[QueryResult], size: tuple[int, int]) -> np.ndarray:
+    """(H, W) float32: the per-pixel maximum of the queries' affordance probabilities, resized
+    (bilinear) from the 192x256 model-frame maps to the image."""
+    if not results:
+        return np.zeros(size, dtype=np.float32)
+    return resize_maps(np.stack([r.affordance for r in results]), size).max(axis=0)
 
 
-def draw_overlay(rgb: np.ndarray, results: Sequence[QueryResult], legend: bool = True) -> np.ndarray:
-    """BGR uint8 image of the input's size with every query's answer drawn on it."""
-    height, width = rgb.shape[:2]
+def heat_overlay(rgb: np.ndarray, heat: np.ndarray) -> np.ndarray:
+    """BGR float32 image: the photo blended with a jet colouring of `heat` (0..1), more where hotter."""
     canvas = cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR).astype(np.float32)
-    thickness = max(1, round(min(height, width) / 300))
+    heat = np.clip(heat, 0, 1)
+    colored = cv2.applyColorMap((heat * 255).astype(np.uint8), cv2.COLORMAP_JET).astype(np.float32)
+    alpha = (0.6 * heat)[..., None]
+    return canvas * (1 - alpha) + colored * alpha
 
-    if results:
-        heat = np.max([_heat(r.affordance, (height, width)) for r in results], axis=0)
-        colored = cv2.applyColorMap((np.clip(heat, 0, 1) * 255).astype(np.uint8), cv2.COLORMAP_JET).astype(np.float32)
-        alpha = (0.6 * np.clip(heat, 0, 1))[..., None]
-        canvas = canvas * (1 - alpha) + colored * alpha
+
+def draw_overlay(rgb: np.ndarray, results: Sequence[QueryResult], legend: bool = True, heat: np.ndarray | None = None) -> np.ndarray:
+    """BGR uint8 image of the input's size with every query's answer drawn on it.
+
+    `heat` is the affordance at input resolution if the caller has it already.
+    """
+    height, width = rgb.shape[:2]
+    thickness = max(1, round(min(height, width) / 300))
+    canvas = heat_overlay(rgb, affordance_at_input(results, (height, width)) if heat is None else heat)
     for i, r in enumerate(results):
         color = np.array(query_color(i), dtype=np.float32)
         canvas[r.mask] = 0.55 * canvas[r.mask] + 0.45 * color

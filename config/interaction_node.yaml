@@ -1,0 +1,43 @@
+# Parameters of threedoi_ros' interaction_node, with their defaults.
+#   ros2 run threedoi_ros interaction_node --ros-args --params-file config/interaction_node.yaml
+# Topic names are relative to the node; remap them to your camera, e.g.
+#   -r image:=/camera/color/image_raw -r camera_info:=/camera/color/camera_info
+#   -r depth:=/camera/aligned_depth_to_color/image_raw -r query_point:=/camera/color/image_raw_mouse_left
+interaction_node:
+  ros__parameters:
+    # Model. `threedoi fetch-weights` downloads the authors' checkpoint to this path.
+    # 'synthetic:tiny' / 'synthetic:vit_b' name synthetic test weights (meaningless answers).
+    checkpoint: "~/.cache/threedoi_ros/checkpoint_20230515.pth"
+    device: cpu              # cpu, cuda, auto
+    precision: auto          # auto (bf16 on AMX/CUDA, else fp32), fp32 (exact), bf16, fp16
+    threads: 0               # CPU inference threads; 0 = one per physical core
+    autostart: true          # false: wait for lifecycle transitions (configure, activate)
+
+    # Inputs.
+    image_transport: raw     # raw: `image`; compressed: `image/compressed` (jpeg/png)
+    image_reliability: best_effort   # best_effort (sensor data) or reliable; see README "QoS"
+    image_depth: 5           # history depth of image, camera_info, depth
+    query_depth: 10          # history depth of the (reliable) query subscriptions
+    output_depth: 5          # history depth of the (reliable) outputs
+    tracking: false          # true: answer the last query set on every new frame
+    stamp_tolerance: 0.0     # s; stamped queries and depth images match an image this close (0: exact)
+    query_timeout: 2.0       # s a stamped query waits for its image
+    frame_cache: 30          # recent frames kept for stamped queries
+    pending_queries: 16      # queries waiting for inference before the oldest is dropped
+
+    # Outputs (all under the node's namespace, ~/...).
+    publish:
+      masks: true            # ~/masks, mono8 label image
+      affordance: true       # ~/affordance, 32FC1
+      affordance_color: true # ~/affordance/color, bgr8
+      depth: true            # ~/depth, 32FC1 metres
+      overlay: true          # ~/overlay, bgr8 for rqt_image_view
+      markers: true          # ~/markers, MarkerArray for RViz
+      interactions: true     # ~/interactions, JSON (schema threedoi_ros/interactions v1)
+      evaluation: false      # ~/evaluation, per-query model-frame data for offline scoring
+    motion:
+      steps: 10              # poses per motion proposal
+      max_rotation: 1.8      # rad a rotating part opens
+      max_translation: 0.4   # m a sliding part opens
+    marker_lifetime: 5.0     # s before RViz drops markers (0: forever)
+    diagnostics_period: 5.0  # s between /diagnostics messages and status log lines

@@ -1,0 +1,93 @@
+"""Starting the interaction node as its own process, the way `ros2 run threedoi_ros
+interaction_node` does: find `<prefix>/lib/threedoi_ros/interaction_node` through the ament index
+and run it. Used by the bag harness and the tests (there is no launch system on PyPI)."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import threading
+import time
+from collections import deque
+from collections.abc import Mapping
+from pathlib import Path
+
+PACKAGE = "threedoi_ros"
+EXECUTABLE = "interaction_node"
+
+
+def executable_path(name: str = EXECUTABLE) -> Path:
+    """`<prefix>/lib/threedoi_ros/<name>` of the installed package, or FileNotFoundError saying how
+    to make it exist."""
+    from ament_index_python.packages import PackageNotFoundError, get_package_prefix
+
+    try:
+        prefix = Path(get_package_prefix(PACKAGE))
+    except PackageNotFoundError:
+        raise FileNotFoundError(f"package {PACKAGE} is not in the ament index (AMENT_PREFIX_PATH): build it with colcon and source install/setup.bash") from None
+    path = prefix / "lib" / PACKAGE / name
+    if not path.is_file():
+        raise FileNotFoundError(f"{path} does not exist: rebuild the package with colcon")
+    return path
+
+
+def ros_arguments(parameters: Mapping[str, object], remappings: Mapping[str, str] | None = None, params_file: str | None = None) -> list[str]:
+    args = ["--ros-args"]
+    if params_file:
+        args += ["--params-file", params_file]
+    for key, value in parameters.items():
+        text = str(value).lower() if isinstance(value, bool) else str(value)
+        args += ["-p", f"{key}:={text}"]
+    for src, dst in (remappings or {}).items():
+        args += ["-r", f"{src}:={dst}"]
+    return args
+
+
+class NodeProcess:
+    """The node in a child process; its output is kept (the last lines) for error reports."""
+
+    def __init__(self, parameters: Mapping[str, object], remappings: Mapping[str, str] | None = None, env: Mapping[str, str] | None = None, params_file: str | None = None) -> None:
+        cmd = [str(executable_path()), *ros_arguments(parameters, remappings, params_file)]
+        self.process = subprocess.Popen(cmd, env=dict(env or os.environ), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, bufsize=1)
+        self._lines: deque[str] = deque(maxlen=2000)
+        self._reader = threading.Thread(target=self._read, daemon=True)
+        self._reader.start()
+
+    def _read(self) -> None:
+        for line in self.process.stdout:
+            self._lines.append(line.rstrip("\n"))
+
+    @property
+    def pid(self) -> int:
+        return self.process.pid
+
+    def output(self) -> str:
+        return "\n".join(self._lines)
+
+    def running(self) -> bool:
+        return self.process.poll() is None
+
+    def wait(self, timeout: float) -> int:
+        code = self.process.wait(timeout)
+        self._reader.join(5)
+        return code
+
+    def stop(self, timeout: float = 20.0) -> int:
+        """SIGINT (a clean rclpy shutdown), then SIGKILL if it does not end in time."""
+        if self.running():
+            self.process.send_signal(2)
+            try:
+                return self.wait(timeout)
+            except subprocess.TimeoutExpired:
+                self.process.kill()
+        return self.wait(timeout)
+
+    def wait_for_output(self, text: str, timeout: float) -> bool:
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            if any(text in line for line in list(self._lines)):
+                return True
+            if not self.running():
+                return any(text in line for line in list(self._lines))
+            time.sleep(0.05)
+        return False

@@ -1,0 +1,38 @@
+"""Running figures for diagnostics: counts and latency percentiles over a recent window."""
+
+from __future__ import annotations
+
+import threading
+from collections import deque
+from dataclasses import dataclass, field
+
+import numpy as np
+
+WINDOW = 200  # latencies kept for the percentiles
+
+
+@dataclass
+class NodeStats:
+    frames_in: int = 0
+    frames_processed: int = 0
+    queries_in: int = 0
+    queries_answered: int = 0
+    bad_messages: int = 0
+    latencies: deque = field(default_factory=lambda: deque(maxlen=WINDOW))
+    lock: threading.Lock = field(default_factory=threading.Lock)
+
+    def count(self, name: str, n: int = 1) -> None:
+        with self.lock:
+            setattr(self, name, getattr(self, name) + n)
+
+    def record_latency(self, seconds: float) -> None:
+        with self.lock:
+            self.latencies.append(seconds)
+
+    def latency_percentiles(self) -> tuple[float | None, float | None]:
+        """(p50, p95) seconds over the window, None before the first answer."""
+        with self.lock:
+            if not self.latencies:
+                return None, None
+            values = np.array(self.latencies)
+        return float(np.percentile(values, 50)), float(np.percentile(values, 95))
