@@ -23,6 +23,7 @@ POINT_SIZE_M = 0.01
 GRASP_DIAMETER_M = 0.04
 ARROW_LENGTH_M = 0.25
 TEXT_HEIGHT_M = 0.05
+MARKER_POINTS = 800  # part points drawn per query: enough to see the part, cheap to send
 
 
 def _duration(seconds: float) -> Duration:
@@ -62,7 +63,8 @@ def answer_to_markers(answer: FrameAnswer, header: Any, lifetime_s: float) -> Ma
             continue
         points = _marker(header, k, "points", Marker.POINTS, lifetime_s)
         points.scale.x = points.scale.y = POINT_SIZE_M
-        points.points = [_point(p) for p in it.points_m]
+        step = max(1, len(it.points_m) // MARKER_POINTS)
+        points.points = [_point(p) for p in it.points_m[::step]]
         markers.append(points)
         anchor = it.points_m.mean(axis=0)
         if it.grasp is not None and it.grasp.point_m is not None:

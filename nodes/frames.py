@@ -5,6 +5,7 @@ from __future__ import annotations
 import itertools
 import time
 from collections import OrderedDict
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, Generic, TypeVar
 
@@ -82,14 +83,17 @@ class PendingQueries:
 
     def take_matching(self, stamp: tuple[int, int], tolerance_s: float) -> list[PendingQuery]:
         target = stamp_ns(stamp)
-        matched = [q for q in self._queries if abs(stamp_ns(q.stamp) - target) <= max(tolerance_s, 0.0) * 1e9]
-        self._queries = [q for q in self._queries if q not in matched]
-        return matched
+        return self._take(lambda q: abs(stamp_ns(q.stamp) - target) <= max(tolerance_s, 0.0) * 1e9)
 
     def take_expired(self, now: float) -> list[PendingQuery]:
-        expired = [q for q in self._queries if q.deadline <= now]
-        self._queries = [q for q in self._queries if q.deadline > now]
-        return expired
+        return self._take(lambda q: q.deadline <= now)
+
+    def _take(self, selected: Callable[[PendingQuery], bool]) -> list[PendingQuery]:
+        taken, kept = [], []
+        for q in self._queries:
+            (taken if selected(q) else kept).append(q)
+        self._queries = kept
+        return taken
 
     def __len__(self) -> int:
         return len(self._queries)

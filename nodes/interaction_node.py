@@ -38,7 +38,7 @@ from .frames import Frame, PendingQueries, PendingQuery, StampCache
 from .stats import NodeStats
 from .worker import InferenceWorker, Job
 
-THROTTLE_S = 2.0  # at most one warning per call site this often
+THROTTLE_S = 2.0  # the same warning at most this often
 
 
 class InteractionNode(LifecycleNode):
@@ -60,6 +60,7 @@ class InteractionNode(LifecycleNode):
         self._inputs: list[Any] = []
         self._housekeeping: list[Any] = []
         self.configure_error: str | None = None
+        self._warned: dict[str, float] = {}
 
     # ------------------------------------------------------------------ lifecycle
 
@@ -142,8 +143,18 @@ class InteractionNode(LifecycleNode):
         return self.get_parameter(name).value
 
     def _warn(self, what: str, exc: BaseException) -> None:
+        """Log a skipped input; the same reason is repeated at most every THROTTLE_S seconds, so a
+        camera streaming bad frames does not flood the log while each new problem still shows."""
         self.stats.count("bad_messages")
-        self.get_logger().warning(f"{what}: {exc}; skipped", throttle_duration_sec=THROTTLE_S)
+        text = f"{what}: {exc}; skipped"
+        now = time.monotonic()
+        with self._lock:
+            if now - self._warned.get(text, -THROTTLE_S) < THROTTLE_S:
+                return
+            if len(self._warned) > 256:  # reasons naming stamps are all distinct: forget old ones
+                self._warned = {k: t for k, t in self._warned.items() if now - t < THROTTLE_S}
+            self._warned[text] = now
+        self.get_logger().warning(text)
 
     def _on_image(self, msg: Image) -> None:
         self._on_frame(msg, image.image_to_rgb, "image")
@@ -170,6 +181,7 @@ class InteractionNode(LifecycleNode):
             self._submit(frame, active, tracking=True, received=frame.received)
 
     def _on_camera_info(self, msg: CameraInfo) -> None:
+        self.stats.count("camera_info_in")
         try:
             intrinsics = camera_info.camera_info_to_intrinsics(msg)
         except ValueError as exc:
@@ -179,6 +191,7 @@ class InteractionNode(LifecycleNode):
             self._intrinsics = intrinsics
 
     def _on_depth(self, msg: Image) -> None:
+        self.stats.count("depth_in")
         try:
             depth = image.depth_to_array(msg)
         except ValueError as exc:
@@ -268,12 +281,11 @@ class InteractionNode(LifecycleNode):
         if "affordance" in pubs:
             pubs["affordance"].publish(image.array_to_image(answer.affordance, "32FC1", header, Image))
         if "affordance_color" in pubs:
-            heat = np.clip(heat_overlay(rgb, answer.affordance), 0, 255).astype(np.uint8)
-            pubs["affordance_color"].publish(image.array_to_image(heat, "bgr8", header, Image))
+            pubs["affordance_color"].publish(image.array_to_image(heat_overlay(rgb, answer.affordance), "bgr8", header, Image))
         if "depth" in pubs:
             pubs["depth"].publish(image.array_to_image(answer.depth.metres, "32FC1", header, Image))
         if "overlay" in pubs:
-            pubs["overlay"].publish(image.array_to_image(draw_overlay(rgb, answer.results, heat=answer.affordance), "bgr8", header, Image))
+            pubs["overlay"].publish(image.array_to_image(draw_overlay(rgb, answer.results, heat=answer.affordance, labels=answer.labels), "bgr8", header, Image))
         if "markers" in pubs:
             pubs["markers"].publish(markers.answer_to_markers(answer, header, float(self._live("marker_lifetime"))))
         if "evaluation" in pubs:
@@ -292,7 +304,8 @@ class InteractionNode(LifecycleNode):
         p50, p95 = self.stats.latency_percentiles()
         s, c = self.stats, worker.counters
         values = {
-            "frames in": s.frames_in, "frames processed": s.frames_processed, "frames dropped": c.frames_dropped,
+            "frames in": s.frames_in, "depth images in": s.depth_in, "camera infos in": s.camera_info_in,
+            "frames processed": s.frames_processed, "frames dropped": c.frames_dropped,
             "queries in": s.queries_in, "queries answered": s.queries_answered, "queries dropped": c.queries_dropped,
             "bad messages": s.bad_messages, "failed jobs": c.jobs_failed, "waiting": worker.pending(), "queries waiting for images": len(self._pending),
             "latency p50 s": "n/a" if p50 is None else f"{p50:.3f}", "latency p95 s": "n/a" if p95 is None else f"{p95:.3f}",

@@ -16,19 +16,21 @@ PACKAGE = "threedoi_ros"
 EXECUTABLE = "interaction_node"
 
 
-def executable_path(name: str = EXECUTABLE) -> Path:
-    """`<prefix>/lib/threedoi_ros/<name>` of the installed package, or FileNotFoundError saying how
-    to make it exist."""
-    from ament_index_python.packages import PackageNotFoundError, get_package_prefix
+def executable_path(env: Mapping[str, str] | None = None, name: str = EXECUTABLE) -> Path:
+    """`<prefix>/lib/threedoi_ros/<name>` of the package in the ament index of `env` (default: this
+    process's environment), or FileNotFoundError saying how to make it exist.
 
-    try:
-        prefix = Path(get_package_prefix(PACKAGE))
-    except PackageNotFoundError:
-        raise FileNotFoundError(f"package {PACKAGE} is not in the ament index (AMENT_PREFIX_PATH): build it with colcon and source install/setup.bash") from None
-    path = prefix / "lib" / PACKAGE / name
-    if not path.is_file():
-        raise FileNotFoundError(f"{path} does not exist: rebuild the package with colcon")
-    return path
+    The lookup `ament_index_python.get_package_prefix` does, on a given environment: the first
+    prefix of AMENT_PREFIX_PATH holding the package's marker in the resource index.
+    """
+    prefixes = (env if env is not None else os.environ).get("AMENT_PREFIX_PATH", "")
+    for prefix in filter(None, prefixes.split(os.pathsep)):
+        if (Path(prefix) / "share" / "ament_index" / "resource_index" / "packages" / PACKAGE).is_file():
+            path = Path(prefix) / "lib" / PACKAGE / name
+            if not path.is_file():
+                raise FileNotFoundError(f"{path} does not exist: rebuild the package with colcon")
+            return path
+    raise FileNotFoundError(f"package {PACKAGE} is not in the ament index (AMENT_PREFIX_PATH): build it with colcon and source install/setup.bash")
 
 
 def ros_arguments(parameters: Mapping[str, object], remappings: Mapping[str, str] | None = None, params_file: str | None = None) -> list[str]:
@@ -47,8 +49,9 @@ class NodeProcess:
     """The node in a child process; its output is kept (the last lines) for error reports."""
 
     def __init__(self, parameters: Mapping[str, object], remappings: Mapping[str, str] | None = None, env: Mapping[str, str] | None = None, params_file: str | None = None) -> None:
-        cmd = [str(executable_path()), *ros_arguments(parameters, remappings, params_file)]
-        self.process = subprocess.Popen(cmd, env=dict(env or os.environ), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, bufsize=1)
+        env = dict(env if env is not None else os.environ)
+        cmd = [str(executable_path(env)), *ros_arguments(parameters, remappings, params_file)]
+        self.process = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, bufsize=1)
         self._lines: deque[str] = deque(maxlen=2000)
         self._reader = threading.Thread(target=self._read, daemon=True)
         self._reader.start()

@@ -14,6 +14,8 @@ WINDOW = 200  # latencies kept for the percentiles
 @dataclass
 class NodeStats:
     frames_in: int = 0
+    depth_in: int = 0
+    camera_info_in: int = 0
     frames_processed: int = 0
     queries_in: int = 0
     queries_answered: int = 0

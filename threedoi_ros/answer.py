@@ -12,12 +12,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from .geometry import Interaction3D, Intrinsics, LiftSettings, MetricDepth, lift_result, metric_depth
-from .overlay import affordance_at_input
+from .overlay import affordance_at_input, label_image
 from .predictor import Predictor
 from .results import QueryResult
-
-MAX_QUERIES = 255  # the label image is mono8: 0 is background, 1..255 the queries
-
 
 @dataclass(frozen=True)
 class Lifted:
@@ -36,16 +33,6 @@ class FrameAnswer:
     labels: np.ndarray  # (H, W) uint8: 0 background, k = query k (1-based), overlaps by mask logit
     affordance: np.ndarray  # (H, W) float32, per-pixel maximum over the queries
     depth_note: str | None  # why a given depth image was not used (the prior was), else None
-
-
-def label_image(results: Sequence[QueryResult]) -> np.ndarray:
-    """(H, W) uint8 label image: where masks overlap, the query with the larger mask logit wins."""
-    if len(results) > MAX_QUERIES:
-        raise ValueError(f"queries: at most {MAX_QUERIES} fit a mono8 label image, got {len(results)}")
-    logits = np.stack([r.mask_logits for r in results])
-    best = np.argmax(logits, axis=0)
-    inside = np.take_along_axis(logits, best[None], axis=0)[0] > 0
-    return np.where(inside, best + 1, 0).astype(np.uint8)
 
 
 def answer_frame(

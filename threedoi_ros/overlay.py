@@ -13,6 +13,8 @@ import numpy as np
 from .postprocess import resize_maps
 from .results import QueryResult
 
+MAX_LABELS = 255  # a mono8 label image: 0 is background, 1..255 the queries
+
 # Distinct BGR colours, one per query (cycled beyond ten).
 PALETTE = (
     (40, 40, 230), (60, 200, 60), (230, 120, 30), (0, 200, 230), (200, 60, 200),
@@ -40,28 +42,38 @@ def affordance_at_input(results: Sequence[QueryResult], size: tuple[int, int]) -
     return resize_maps(np.stack([r.affordance for r in results]), size).max(axis=0)
 
 
+def label_image(results: Sequence[QueryResult]) -> np.ndarray:
+    """(H, W) uint8: 0 background, k = query k (1-based); where masks overlap, the query with the
+    larger mask logit wins."""
+    if len(results) > MAX_LABELS:
+        raise ValueError(f"queries: at most {MAX_LABELS} fit a mono8 label image, got {len(results)}")
+    logits = np.stack([r.mask_logits for r in results])
+    best = np.argmax(logits, axis=0)
+    inside = np.take_along_axis(logits, best[None], axis=0)[0] > 0
+    return np.where(inside, best + 1, 0).astype(np.uint8)
+
+
 def heat_overlay(rgb: np.ndarray, heat: np.ndarray) -> np.ndarray:
-    """BGR float32 image: the photo blended with a jet colouring of `heat` (0..1), more where hotter."""
-    canvas = cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR).astype(np.float32)
+    """BGR uint8 image: the photo blended with a jet colouring of `heat` (0..1), more where hotter."""
+    canvas = cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)
     heat = np.clip(heat, 0, 1)
-    colored = cv2.applyColorMap((heat * 255).astype(np.uint8), cv2.COLORMAP_JET).astype(np.float32)
-    alpha = (0.6 * heat)[..., None]
-    return canvas * (1 - alpha) + colored * alpha
+    colored = cv2.applyColorMap((heat * 255).astype(np.uint8), cv2.COLORMAP_JET)
+    alpha = (0.6 * heat).astype(np.float32)
+    return cv2.blendLinear(colored, canvas, alpha, 1 - alpha)
 
 
-def draw_overlay(rgb: np.ndarray, results: Sequence[QueryResult], legend: bool = True, heat: np.ndarray | None = None) -> np.ndarray:
+def draw_overlay(rgb: np.ndarray, results: Sequence[QueryResult], legend: bool = True, heat: np.ndarray | None = None, labels: np.ndarray | None = None) -> np.ndarray:
     """BGR uint8 image of the input's size with every query's answer drawn on it.
 
-    `heat` is the affordance at input resolution if the caller has it already.
+    `heat` (affordance at input resolution) and `labels` (`label_image`) if the caller has them.
     """
     height, width = rgb.shape[:2]
     thickness = max(1, round(min(height, width) / 300))
-    canvas = heat_overlay(rgb, affordance_at_input(results, (height, width)) if heat is None else heat)
-    for i, r in enumerate(results):
-        color = np.array(query_color(i), dtype=np.float32)
-        canvas[r.mask] = 0.55 * canvas[r.mask] + 0.45 * color
-
-    out = np.clip(canvas, 0, 255).astype(np.uint8)
+    out = heat_overlay(rgb, affordance_at_input(results, (height, width)) if heat is None else heat)
+    if results:
+        labels = label_image(results) if labels is None else labels
+        tint = np.array([(0, 0, 0), *(query_color(i) for i in range(len(results)))], dtype=np.uint8)[labels]
+        np.copyto(out, cv2.addWeighted(out, 0.55, tint, 0.45, 0), where=(labels > 0)[..., None])
     for i, r in enumerate(results):
         color = query_color(i)
         x0, y0, x1, y1 = (int(round(v)) for v in r.box)
