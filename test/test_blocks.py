@@ -216,9 +216,11 @@ def test_channels_last_upscaling_equals_the_sequential():
     decoder.load_state_dict({k[len(prefix):]: v for k, v in synthetic_state_dict(TINY, 1).items() if k.startswith(prefix) and "_embed" not in k})
     decoder = decoder.double()
     x = torch.randn(2, 256, 16, 16, dtype=torch.float64)
+    hyper = torch.randn(2, 32, dtype=torch.float64)
     with torch.no_grad():
-        expected = decoder.output_upscaling(x).permute(0, 2, 3, 1)
-        torch.testing.assert_close(decoder.upscale(x.permute(0, 2, 3, 1)), expected, rtol=1e-10, atol=1e-10)
+        upscaled = decoder.output_upscaling(x)  # (2, 32, 64, 64)
+        expected = torch.einsum("nchw,nc->nhw", upscaled, hyper)
+        torch.testing.assert_close(decoder.mask_logits(x.permute(0, 2, 3, 1), hyper), expected, rtol=1e-10, atol=1e-10)
 
 
 def test_window_padding_with_the_bias_equals_projecting_zero_tokens():
