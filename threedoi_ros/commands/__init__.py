@@ -1,5 +1,5 @@
 """One module per `threedoi` subcommand; each has `register(subparsers)` setting `run`."""
 
-from . import animate, bench, fetch_weights, make_test_checkpoint, predict
+from . import animate, bag, bench, fetch_weights, make_test_checkpoint, predict
 
-COMMANDS = (predict, make_test_checkpoint, fetch_weights, bench, animate)
+COMMANDS = (predict, make_test_checkpoint, fetch_weights, bench, animate, bag)

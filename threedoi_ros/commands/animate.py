@@ -61,7 +61,7 @@ def run(args: argparse.Namespace) -> int:
     if sensor is not None:
         check_registered_size(sensor.shape, (height, width))
 
-    predictor = Predictor.from_checkpoint(args.checkpoint, device=args.device, precision=args.precision)
+    predictor = Predictor.open(args.checkpoint, device=args.device, precision=args.precision)
     result = predictor.predict_image(rgb, [args.point])[0]
     depth = metric_depth(predictor.depth_at_input_resolution(), sensor)
     interaction = lift_result(result, depth.metres, intrinsics, settings)

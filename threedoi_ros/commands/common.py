@@ -40,6 +40,6 @@ def add_model_args(parser: argparse.ArgumentParser) -> None:
     """--checkpoint, --device, --precision: how every model-running command chooses its model."""
     from ..runtime import DEVICES, PRECISIONS
 
-    parser.add_argument("--checkpoint", required=True, help="3DOI checkpoint (.pth as released, state dict, or .safetensors)")
+    parser.add_argument("--checkpoint", required=True, help="3DOI checkpoint (.pth as released, state dict, or .safetensors); synthetic:tiny or synthetic:vit_b for test weights")
     parser.add_argument("--device", default="cpu", choices=DEVICES, help="where to run (default: cpu)")
     parser.add_argument("--precision", default="auto", choices=PRECISIONS, help="auto (default): bf16 on AMX/CUDA, else fp32; fp32 is the exact path")

@@ -34,7 +34,7 @@ def run(args: argparse.Namespace) -> int:
     rgb = read_rgb(args.image)
     height, width = rgb.shape[:2]
     try:
-        predictor = Predictor.from_checkpoint(args.checkpoint, device=args.device, precision=args.precision)
+        predictor = Predictor.open(args.checkpoint, device=args.device, precision=args.precision)
         results = predictor.predict_image(rgb, args.point)
     except ValueError as exc:
         raise CommandError(str(exc)) from None
