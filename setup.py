@@ -14,6 +14,9 @@ setup(
         ("share/ament_index/resource_index/packages", [f"resource/{PACKAGE}"]),
         (f"share/{PACKAGE}", ["package.xml"]),
         (f"share/{PACKAGE}/config", glob("config/*.yaml")),
+        # `threedoi bag demo`'s shipped data (the test photos and their hand-made annotations).
+        (f"share/{PACKAGE}/demo", ["test/data/annotations.json"]),
+        (f"share/{PACKAGE}/demo/images", sorted(glob("test/data/images/*"))),
     ],
     install_requires=["setuptools"],
     zip_safe=False,

@@ -272,6 +272,8 @@ class InteractionNode(LifecycleNode):
         self.stats.count("frames_processed" if job.tracking else "queries_answered")
 
     def _on_job_error(self, job: Job, exc: BaseException) -> None:
+        if not self.context.ok():
+            return  # shutting down (Ctrl-C): the publishers are gone, nothing went wrong
         self.get_logger().error(f"inference failed on frame {job.frame.stamp}: {exc!r}\n{traceback.format_exc()}")
 
     def _publish(self, answer: FrameAnswer, job: Job, predictor: Predictor) -> None:

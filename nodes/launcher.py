@@ -4,7 +4,10 @@ and run it. Used by the bag harness and the tests (there is no launch system on 
 
 from __future__ import annotations
 
+import ctypes
+import ctypes.util
 import os
+import signal
 import subprocess
 import threading
 import time
@@ -14,6 +17,7 @@ from pathlib import Path
 
 PACKAGE = "threedoi_ros"
 EXECUTABLE = "interaction_node"
+PR_SET_PDEATHSIG = 1  # linux/prctl.h
 
 
 def executable_path(env: Mapping[str, str] | None = None, name: str = EXECUTABLE) -> Path:
@@ -45,13 +49,21 @@ def ros_arguments(parameters: Mapping[str, object], remappings: Mapping[str, str
     return args
 
 
+def _end_with_parent() -> None:
+    """In the child before exec (Linux): SIGTERM when the parent dies, even by SIGKILL, so a
+    killed harness never leaves a node running."""
+    name = ctypes.util.find_library("c")
+    if name:
+        ctypes.CDLL(name).prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
+
+
 class NodeProcess:
     """The node in a child process; its output is kept (the last lines) for error reports."""
 
     def __init__(self, parameters: Mapping[str, object], remappings: Mapping[str, str] | None = None, env: Mapping[str, str] | None = None, params_file: str | None = None) -> None:
         env = dict(env if env is not None else os.environ)
         cmd = [str(executable_path(env)), *ros_arguments(parameters, remappings, params_file)]
-        self.process = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, bufsize=1)
+        self.process = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, bufsize=1, preexec_fn=_end_with_parent)
         self._lines: deque[str] = deque(maxlen=2000)
         self._reader = threading.Thread(target=self._read, daemon=True)
         self._reader.start()
