@@ -108,10 +108,11 @@ def check_checkpoint(spec: str | None, attach: bool) -> None:
         raise ValueError(f"checkpoint: {spec} is not a file (`threedoi fetch-weights` downloads the released one)")
 
 
-def record_replay(options: EvalOptions, inputs: InputBag, env: Mapping[str, str]) -> tuple[ReplayLog, dict[str, str], tuple[str, ...]]:
+def record_replay(options: EvalOptions, inputs: InputBag, env: Mapping[str, str]) -> tuple[ReplayLog, dict[str, str], tuple[str, ...], list[str]]:
     """Replay `inputs` through the node while recording its outputs into OUT/recording.
 
-    Returns the replay log, what is known of the node (for the report) and warnings.
+    Returns the replay log, what is known of the node (for the report), warnings, and when frames
+    went unanswered the started node's last complaints (for the report's problems).
     """
     recording = options.out / RECORDING
     settings = target.NodeSettings(
@@ -121,6 +122,7 @@ def record_replay(options: EvalOptions, inputs: InputBag, env: Mapping[str, str]
         threads=options.threads,
         compressed=inputs.image_topic == topics.COMPRESSED_IMAGE,
         evaluation_only=options.record == "evaluation",
+        query_timeout_s=options.timeout_s,
     )
     warnings: list[str] = []
     with Harness() as harness:
@@ -138,12 +140,19 @@ def record_replay(options: EvalOptions, inputs: InputBag, env: Mapping[str, str]
                 log = replay(inputs, harness, publishers, recorder.answers, node.failure, rate=options.rate, limit=options.limit, timeout_s=options.timeout_s)
                 if not recorder.settle(SETTLE_S):
                     warnings.append(f"some outputs of the last frames had not arrived {SETTLE_S:g} s after their answers; the recording lacks them")
+                notes = [f"the node said: {line}" for line in _node_complaints(node)] if any(f.latency_s is None for f in log.frames) else []
                 bag.add_topic(topics.REPLAY_LOG, topics.TYPES[topics.REPLAY_LOG], [bag_qos(topics.PLAYBACK_QOS)])
                 for entry in log.frames:
                     bag.write(topics.REPLAY_LOG, recorder.log_time_ns(), content.string(entry.to_json()))
         finally:
             node.stop()
-    return log, about, tuple(node.warnings + warnings)
+    return log, about, tuple(node.warnings + warnings), notes
+
+
+def _node_complaints(node: target.Target, most: int = 10) -> list[str]:
+    """The started node's last warnings and errors: why frames went unanswered."""
+    output = node.process.output() if node.process is not None else ""
+    return [line.strip() for line in output.splitlines() if "[WARN]" in line or "[ERROR]" in line][-most:]
 
 
 def _about(harness: Harness, node: target.Target, settings: target.NodeSettings | None) -> dict[str, str]:
@@ -182,14 +191,14 @@ def evaluate(options: EvalOptions, command: Sequence[str] | str, env: Mapping[st
         raise ValueError(f"record: expected one of {', '.join(RECORD_CHOICES)}, got {options.record!r}")
     check_checkpoint(options.checkpoint, options.attach)
     inputs = read_input_bag(options.bag)
-    log, about, warnings = record_replay(options, inputs, env)
+    log, about, warnings, notes = record_replay(options, inputs, env)
     recording = options.out / RECORDING
     if not inputs.ground_truth:
         return EvalOutcome(recording, log, None, None, warnings)
     scored = score_recording(recording, inputs)
     provenance = versions({**about, "input bag": f"{inputs.path} ({len(inputs.frames)} frames, {inputs.image_topic})", "recording": f"{RECORDING}/ (rosbag2 MCAP)"})
     stopped = [] if log.stopped is None else [f"the replay stopped: {log.stopped}"]
-    files = report(options.out, inputs, scored, protocol=options.protocol, command=command, versions=provenance, problems=stopped)
+    files = report(options.out, inputs, scored, protocol=options.protocol, command=command, versions=provenance, problems=stopped + notes)
     return EvalOutcome(recording, log, files, scored, warnings)
 
 

@@ -34,6 +34,7 @@ class NodeSettings:
     threads: int = 0
     compressed: bool = False  # the bag's images are CompressedImage
     evaluation_only: bool = False  # publish nothing but ~/evaluation
+    query_timeout_s: float = 60.0  # how long a frame's query may wait for its image (topics are not ordered)
 
     def parameters(self) -> dict[str, object]:
         params: dict[str, object] = {
@@ -44,6 +45,9 @@ class NodeSettings:
             "image_transport": "compressed" if self.compressed else "raw",
             "image_reliability": "reliable",  # never lose a frame of a replay
             "publish.evaluation": True,
+            # a frame's query can overtake its (much larger) image on DDS: let it wait as long as
+            # the replay waits for the answer, so a slow image is late, not a miss
+            "query_timeout": self.query_timeout_s,
         }
         if self.evaluation_only:
             params.update({f"publish.{name}": False for name in OTHER_OUTPUTS})

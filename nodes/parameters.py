@@ -48,7 +48,7 @@ SPECS: tuple[Spec, ...] = (
          read_only=False),
     Spec("stamp_tolerance", 0.0, "seconds: a stamped query or a depth image matches a colour image this close in time (0: exact)",
          range=(0.0, 10.0), read_only=False),
-    Spec("query_timeout", 2.0, "seconds a stamped query waits for its image before it is dropped", range=(0.01, 600.0), read_only=False),
+    Spec("query_timeout", 2.0, "seconds a stamped query waits for its image before it is dropped", range=(0.01, 3600.0), read_only=False),
     Spec("frame_cache", 30, "recent colour frames kept for stamped queries", range=(1, 1000)),
     Spec("pending_queries", 16, "queries waiting for inference before the oldest is dropped", range=(1, 1000)),
     *(Spec(f"publish.{name}", name != "evaluation", f"publish ~/{name.replace('_', '/')}" + (" (per-query model-frame data for offline scoring)" if name == "evaluation" else ""))

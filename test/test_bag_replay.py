@@ -193,6 +193,7 @@ def test_a_frame_the_node_does_not_answer_is_a_miss_not_a_hang(whirl, tmp_path):
     doc = results(tmp_path / "out")
     assert doc["complete"] is False and doc["latency"]["misses"] == 1 and doc["images"] == 1
     assert any("1 of 2 frames got no answer from the node" in p for p in doc["problems"])
+    assert any(p.startswith("the node said: ") and "camera info is for 1280x720 images" in p for p in doc["problems"])
     assert "(INCOMPLETE)" in (tmp_path / "out" / "report.md").read_text().splitlines()[0]
 
 
