@@ -65,19 +65,22 @@ class MaskDecoder(nn.Module):
     ) -> DecoderOutput:
         """image_embedding (1, C, h, w), image_pe (1, C, h, w), sparse (N, T, C), dense (1, C, h, w).
 
-        The image side is shared by the N prompts (not copied N times).
+        The image side is shared by the N prompts (not copied N times). Inputs are cast to the
+        dtype of the decoder's weights (float32, or bf16/fp16 on the fast path).
         """
+        dtype = self.iou_token.weight.dtype  # the transformer's
         n = sparse_prompt.shape[0]
         output_tokens = torch.cat([self.iou_token.weight, self.mask_tokens.weight], dim=0)
-        tokens = torch.cat([output_tokens.unsqueeze(0).expand(n, -1, -1), sparse_prompt], dim=1)
-        src = image_embedding + dense_prompt
+        tokens = torch.cat([output_tokens.unsqueeze(0).expand(n, -1, -1), sparse_prompt.to(dtype)], dim=1)
+        src = (image_embedding + dense_prompt).to(dtype)
+        image_pe = image_pe.to(dtype)
         _, c, h, w = src.shape
 
         hs, keys = self.transformer(src, image_pe, tokens)
         mask_token_out = hs[:, 1, :]  # mask token 0: the single-mask output
 
-        hyper = self.output_hypernetworks_mlps[0](mask_token_out)
-        logits = self.mask_logits(keys.reshape(n, h, w, c), hyper)
+        hyper = self.output_hypernetworks_mlps[0](mask_token_out.to(self.output_hypernetworks_mlps[0].layers[0].weight.dtype))
+        logits = self.mask_logits(keys.reshape(n, h, w, c), hyper).float()
         properties = {name: getattr(self, name)(mask_token_out) for name in self.property_names}
         return DecoderOutput(low_res_logits=logits, properties=properties)
 
@@ -95,7 +98,8 @@ class MaskDecoder(nn.Module):
         w1, b1 = _deconv_matrix(up1)
         w2, b2 = _deconv_matrix(up2)
         n, h, w, c = keys.shape
-        tokens = keys.reshape(n, h * w, c)
+        tokens = keys.reshape(n, h * w, c).to(w1.dtype)  # the upscaling runs in its weights' dtype
+        hyper = hyper.to(w1.dtype)
         out = keys.new_empty((n, h * w, 16))  # per token: (a, b, c, d) offsets of its 4x4 pixels
         for i in range(n):
             for start in range(0, h * w, UPSCALE_CHUNK):
