@@ -256,6 +256,7 @@ class InteractionNode(LifecycleNode):
             self._encoded_serial = None
             predictor.set_image(job.frame.rgb)
             self._encoded_serial = job.frame.serial
+            self.stats.count("images_encoded")
         settings = LiftSettings(
             steps=int(self._live("motion.steps")),
             max_rotation_rad=float(self._live("motion.max_rotation")),
@@ -307,7 +308,7 @@ class InteractionNode(LifecycleNode):
         s, c = self.stats, worker.counters
         values = {
             "frames in": s.frames_in, "depth images in": s.depth_in, "camera infos in": s.camera_info_in,
-            "frames processed": s.frames_processed, "frames dropped": c.frames_dropped,
+            "frames processed": s.frames_processed, "frames dropped": c.frames_dropped, "images encoded": s.images_encoded,
             "queries in": s.queries_in, "queries answered": s.queries_answered, "queries dropped": c.queries_dropped,
             "bad messages": s.bad_messages, "failed jobs": c.jobs_failed, "waiting": worker.pending(), "queries waiting for images": len(self._pending),
             "latency p50 s": "n/a" if p50 is None else f"{p50:.3f}", "latency p95 s": "n/a" if p95 is None else f"{p95:.3f}",

@@ -17,6 +17,7 @@ class NodeStats:
     depth_in: int = 0
     camera_info_in: int = 0
     frames_processed: int = 0
+    images_encoded: int = 0
     queries_in: int = 0
     queries_answered: int = 0
     bad_messages: int = 0

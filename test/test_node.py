@@ -160,6 +160,8 @@ def test_stamped_queries_find_their_image():
         points.publish(PointStamped(header=Header(frame_id=FRAME), point=Point(x=7.0, y=8.0)))  # zero stamp: latest
         third = answered(client, 3)[2]
         assert third["stamp"]["sec"] == 3
+        # three answers, two images: the click on the image already encoded reused its embedding
+        assert client.spin_until(lambda: diagnostic(client, "images encoded") == 2 and diagnostic(client, "queries answered") == 3, 10)
 
 
 def test_bad_input_is_logged_and_skipped_and_the_node_keeps_serving():
