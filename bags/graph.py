@@ -73,11 +73,11 @@ def split_name(full_name: str) -> tuple[str, str]:
 
 
 class Harness:
-    """One node on the environment's domain, with an executor spun by `spin_until`."""
+    """One node on the environment's domain (or `domain_id`), with an executor spun by `spin_until`."""
 
-    def __init__(self, name: str = f"threedoi_bag_harness_{os.getpid()}") -> None:
+    def __init__(self, name: str = f"threedoi_bag_harness_{os.getpid()}", domain_id: int | None = None) -> None:
         self.context = Context()
-        rclpy.init(context=self.context)
+        rclpy.init(context=self.context, domain_id=domain_id)  # None: ROS_DOMAIN_ID
         self.node = Node(name, context=self.context, start_parameter_services=False)
         self.executor = SingleThreadedExecutor(context=self.context)
         self.executor.add_node(self.node)

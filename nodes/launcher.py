@@ -37,6 +37,15 @@ def executable_path(env: Mapping[str, str] | None = None, name: str = EXECUTABLE
     raise FileNotFoundError(f"package {PACKAGE} is not in the ament index (AMENT_PREFIX_PATH): build it with colcon and source install/setup.bash")
 
 
+def workspace_env(install: str | os.PathLike) -> dict[str, str]:
+    """os.environ plus what `source <install>/setup.bash` sets (AMENT_PREFIX_PATH, PYTHONPATH, ...)."""
+    setup = Path(install) / "setup.bash"
+    if not setup.is_file():
+        raise FileNotFoundError(f"{setup} is missing: build the workspace with colcon (scripts/setup does)")
+    out = subprocess.run(["bash", "-c", f'source "{setup}" && env -0'], capture_output=True, check=True).stdout
+    return dict(item.split("=", 1) for item in out.decode().split("\0") if "=" in item)
+
+
 def ros_arguments(parameters: Mapping[str, object], remappings: Mapping[str, str] | None = None, params_file: str | None = None) -> list[str]:
     args = ["--ros-args"]
     if params_file:

@@ -16,7 +16,6 @@ import argparse
 import json
 import os
 import statistics
-import subprocess
 import sys
 import tempfile
 import time
@@ -26,20 +25,17 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 import numpy as np  # noqa: E402
-import rclpy  # noqa: E402
 from builtin_interfaces.msg import Time  # noqa: E402
 from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
 from geometry_msgs.msg import Point32, PolygonStamped  # noqa: E402
-from rclpy.context import Context  # noqa: E402
-from rclpy.executors import SingleThreadedExecutor  # noqa: E402
-from rclpy.node import Node  # noqa: E402
 from rclpy.qos import QoSProfile, ReliabilityPolicy  # noqa: E402
 from sensor_msgs.msg import Image  # noqa: E402
 from std_msgs.msg import Header, String  # noqa: E402
 from visualization_msgs.msg import MarkerArray  # noqa: E402
 
 from msg_adapters.image import array_to_image  # noqa: E402
-from nodes.launcher import NodeProcess  # noqa: E402
+from bags.graph import Harness  # noqa: E402
+from nodes.launcher import NodeProcess, workspace_env  # noqa: E402
 from threedoi_ros.benchmark import cpu_model, format_table  # noqa: E402
 from threedoi_ros.checkpoint import make_test_checkpoint  # noqa: E402
 from threedoi_ros.commands.common import read_rgb  # noqa: E402
@@ -51,20 +47,12 @@ PHOTO = REPO / "test" / "data" / "images" / "AR_0Mi_dDnmF2Y_6_2610_15.jpg"
 DOMAIN = 57
 
 
-def install_env() -> dict[str, str]:
-    out = subprocess.run(["bash", "-c", f"source {REPO / 'install' / 'setup.bash'} && env -0"], capture_output=True, check=True).stdout
-    return dict(item.split("=", 1) for item in out.decode().split("\0") if "=" in item) | {"ROS_DOMAIN_ID": str(DOMAIN)}
-
-
 class Probe:
     """Publishes frames and notes when each output of each stamp arrives."""
 
     def __init__(self) -> None:
-        self.context = Context()
-        rclpy.init(context=self.context, domain_id=DOMAIN)
-        self.node = Node("measure_node", context=self.context)
-        self.executor = SingleThreadedExecutor(context=self.context)
-        self.executor.add_node(self.node)
+        self.harness = Harness("measure_node", domain_id=DOMAIN)
+        self.node = self.harness.node
         self.images = self.node.create_publisher(Image, "/image", RELIABLE)
         self.queries = self.node.create_publisher(PolygonStamped, "/query_points", RELIABLE)
         self.arrivals: dict[int, dict[str, float]] = {}
@@ -78,19 +66,8 @@ class Probe:
         sec = header.stamp.sec if header is not None else json.loads(msg.data)["stamp"]["sec"]
         self.arrivals.setdefault(sec, {})[name] = time.monotonic()
 
-    def spin_until(self, condition, timeout: float) -> bool:
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline and not condition():
-            self.executor.spin_once(timeout_sec=0.01)
-        return condition()
-
     def complete(self, sec: int) -> bool:
         return len(self.arrivals.get(sec, {})) == len(OUTPUTS)
-
-    def close(self) -> None:
-        self.executor.shutdown()
-        self.node.destroy_node()
-        rclpy.shutdown(context=self.context)
 
 
 def _header(sec: int) -> Header:
@@ -110,10 +87,12 @@ def _rss_mib(pid: int) -> float:
 
 
 def run_precision(checkpoint: Path, precision: str, frames: int, seconds: float, rgb: np.ndarray) -> dict[str, object]:
-    node = NodeProcess({"checkpoint": str(checkpoint), "precision": precision, "image_reliability": "reliable", "tracking": True, "diagnostics_period": 1.0}, env=install_env())
+    env = workspace_env(REPO / "install") | {"ROS_DOMAIN_ID": str(DOMAIN)}
+    node = NodeProcess({"checkpoint": str(checkpoint), "precision": precision, "image_reliability": "reliable", "tracking": True, "diagnostics_period": 1.0}, env=env)
     probe = Probe()
+    spin_until = probe.harness.spin_until
     try:
-        if not probe.spin_until(lambda: probe.images.get_subscription_count() > 0 and probe.queries.get_subscription_count() > 0, 180):
+        if not spin_until(lambda: probe.images.get_subscription_count() > 0 and probe.queries.get_subscription_count() > 0, 180):
             raise RuntimeError(f"node did not come up:\n{node.output()}")
         query = PolygonStamped(header=_header(0))
         query.polygon.points = [Point32(x=float(x), y=float(y)) for x, y in ((200, 200), (640, 360), (1000, 500), (300, 600), (1100, 150))]
@@ -125,7 +104,7 @@ def run_precision(checkpoint: Path, precision: str, frames: int, seconds: float,
             msg = image_msgs.setdefault(sec, array_to_image(rgb, "rgb8", _header(sec), Image))
             start = time.monotonic()
             probe.images.publish(msg)
-            if not probe.spin_until(lambda: probe.complete(sec), 120):
+            if not spin_until(lambda: probe.complete(sec), 120):
                 raise RuntimeError(f"frame {sec} not answered:\n{node.output()[-3000:]}")
             if i:
                 latencies.append(max(probe.arrivals[sec].values()) - start)
@@ -140,10 +119,10 @@ def run_precision(checkpoint: Path, precision: str, frames: int, seconds: float,
                 sent += 1
                 next_frame += 1 / 30
                 rss_peak = max(rss_peak, _rss_mib(node.pid))
-            probe.executor.spin_once(timeout_sec=max(0.0, next_frame - time.monotonic()))
+            spin_until(lambda: time.monotonic() >= next_frame, max(0.0, next_frame - time.monotonic()))
         wall = time.monotonic() - wall_start
         cpu = _cpu_seconds(node.pid) - cpu_start
-        probe.spin_until(lambda: False, 3.0)
+        probe.harness.spin_for(3.0)
         answered = sum(1 for s in probe.arrivals if s > 10_000 and probe.complete(s))
         values = {kv.key: kv.value for kv in probe.diagnostics[-1].status[0].values} if probe.diagnostics else {}
         return {
@@ -153,7 +132,7 @@ def run_precision(checkpoint: Path, precision: str, frames: int, seconds: float,
             "cpu": 100 * cpu / wall, "rss_start": rss_start, "rss_peak": rss_peak, "rss_end": _rss_mib(node.pid),
         }
     finally:
-        probe.close()
+        probe.harness.close()
         node.stop()
 
 
