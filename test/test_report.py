@@ -51,8 +51,9 @@ def _scored(names=("AR_a.jpg", "EK_b.jpg", "taskonomy_s_point_1_view_1_domain_rg
 
 def _write(out: Path, scorer: Scorer, **kwargs):
     table = scorer.table(kwargs.pop("protocol", "correct"))
+    gallery = kwargs.pop("gallery", scorer.gallery())
     return write_report(out, table, scorer.instances, scorer.images, dataset="3doi_v1", split="test", command=COMMAND,
-                        versions=VERSIONS, gallery=scorer.gallery(), **kwargs)
+                        versions=VERSIONS, gallery=gallery, **kwargs)
 
 
 def test_latency_summary_from_samples():
@@ -163,3 +164,11 @@ def test_a_dataset_without_published_numbers_says_so(tmp_path):
     assert "The paper publishes no numbers for a dataset named `my_lab`." in report
     assert "Not measured (scored without a replay)." in report
     assert not (tmp_path / "contact_sheet.png").exists()
+
+
+def test_a_rewritten_report_without_a_gallery_drops_the_old_contact_sheet(tmp_path):
+    out = tmp_path / "results"
+    _write(out, _scored())
+    assert (out / "contact_sheet.png").is_file()
+    _write(out, _scored(), gallery={})
+    assert not (out / "contact_sheet.png").exists()

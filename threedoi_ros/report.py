@@ -354,10 +354,12 @@ def write_report(
     dest = out / "columns.png"
     _save_figure(columns_figure(table, instances, images, dataset), dest)
     written.append(dest)
+    dest = out / "contact_sheet.png"
     if gallery and any(gallery.values()):
-        dest = out / "contact_sheet.png"
         write_image_file(dest, contact_sheet(gallery))
         written.append(dest)
+    else:
+        dest.unlink(missing_ok=True)  # an earlier run's sheet would not belong to this report
     for name, text in (("per_instance.csv", per_instance_csv(instances, table.protocol)), ("per_image.csv", per_image_csv(images))):
         write_text_atomic(out / name, text)
         written.append(out / name)
