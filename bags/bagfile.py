@@ -27,7 +27,6 @@ from rosbags.typesys.store import Typestore
 from .topics import QosSpec
 
 BAG_VERSION = 9  # rosbag2 metadata version of Jazzy
-STORAGE = "mcap"
 
 
 class BagError(ValueError):
@@ -74,9 +73,6 @@ class BagWriter:
     def add_topic(self, topic: str, msgtype: str, qos: Sequence[Qos]) -> None:
         self._connections[topic] = self._writer.add_connection(topic, msgtype, typestore=typestore(), offered_qos_profiles=list(qos))
         self.counts[topic] = 0
-
-    def has_topic(self, topic: str) -> bool:
-        return topic in self._connections
 
     def write(self, topic: str, log_time_ns: int, message: Any) -> None:
         """A rosbags message object, serialised as CDR."""

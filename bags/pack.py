@@ -14,11 +14,11 @@ from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
-import cv2
 import numpy as np
 
 from threedoi_ros.dataset import DatasetError, DatasetImage, DatasetSplit, ImageAnnotation
 from threedoi_ros.geometry import Intrinsics
+from threedoi_ros.image_file import ImageFileError, read_rgb
 
 from . import content, topics
 from .bagfile import BagError, BagWriter, bag_qos, create_bag
@@ -89,10 +89,10 @@ def dataset_frame(image: DatasetImage, compressed: bool) -> Frame:
 
 def folder_frame(path: Path, points: Sequence[tuple[float, float]], intrinsics: Intrinsics | None, compressed: bool) -> Frame:
     """A user's image: the given pixels, the given calibration (or the default), no ground truth."""
-    bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
-    if bgr is None:
-        raise DatasetError(path.name, f"cannot decode image {path}")
-    rgb = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+    try:
+        rgb = read_rgb(path)
+    except ImageFileError as exc:
+        raise DatasetError(path.name, exc.reason) from exc
     height, width = rgb.shape[:2]
     outside = [p for p in points if not (0 <= p[0] < width and 0 <= p[1] < height)]
     if outside:

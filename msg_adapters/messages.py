@@ -20,11 +20,6 @@ def make_message(cls: type[M], **fields: Any) -> M:
     return cls(**fields)
 
 
-def stamp_seconds(stamp: Any) -> float:
-    """builtin_interfaces/Time -> seconds."""
-    return int(stamp.sec) + int(stamp.nanosec) * 1e-9
-
-
 def stamp_key(stamp: Any) -> tuple[int, int]:
     """An exact, hashable form of a stamp."""
     return int(stamp.sec), int(stamp.nanosec)

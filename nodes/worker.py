@@ -8,7 +8,6 @@ the replaced frames are dropped and counted.
 from __future__ import annotations
 
 import threading
-import time
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -30,7 +29,6 @@ class Job:
 class Counters:
     frames_dropped: int = 0
     queries_dropped: int = 0
-    jobs_done: int = 0
     jobs_failed: int = 0
 
 
@@ -46,7 +44,6 @@ class InferenceWorker:
         self._cond = threading.Condition()
         self._stopping = False
         self.counters = Counters()
-        self.busy_since: float | None = None
         self._thread = threading.Thread(target=self._run, name="threedoi-inference", daemon=True)
         self._thread.start()
 
@@ -89,12 +86,8 @@ class InferenceWorker:
 
     def _run(self) -> None:
         while (job := self._next()) is not None:
-            self.busy_since = time.monotonic()
             try:
                 self._process(job)
-                self.counters.jobs_done += 1
             except Exception as exc:  # a bad job must not end the thread: log it and serve the next
                 self.counters.jobs_failed += 1
                 self._on_error(job, exc)
-            finally:
-                self.busy_since = None

@@ -38,7 +38,7 @@ from bags.graph import Harness  # noqa: E402
 from nodes.launcher import NodeProcess, workspace_env  # noqa: E402
 from threedoi_ros.benchmark import cpu_model, format_table  # noqa: E402
 from threedoi_ros.checkpoint import make_test_checkpoint  # noqa: E402
-from threedoi_ros.commands.common import read_rgb  # noqa: E402
+from threedoi_ros.image_file import read_rgb  # noqa: E402
 from threedoi_ros.runtime import cpu_has_amx_bf16  # noqa: E402
 
 RELIABLE = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)

@@ -71,7 +71,7 @@ def test_predict_writes_result_overlay_and_arrays(tmp_path, tiny_checkpoint):
         (["predict", "missing.jpg", "--point", "1,1"], "no such image file"),
         (["predict", str(PHOTO), "--point", "5000,1"], "outside the 1280x720 image"),
         (["predict", str(PHOTO), "--point", "nan,1"], "not finite"),
-        (["predict", str(Path(__file__)), "--point", "1,1"], "not a readable image"),
+        (["predict", str(Path(__file__)), "--point", "1,1"], "cannot decode image"),
     ],
 )
 def test_predict_bad_input_exits_1_with_one_line(tmp_path, tiny_checkpoint, args, needle):

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import subprocess
 import sys
 from pathlib import Path
 
@@ -14,7 +13,6 @@ from threedoi_ros import Predictor
 from threedoi_ros.benchmark import compare, encoder_flops
 from threedoi_ros.runtime import configure, cpu_has_amx_bf16, keep_freed_memory, physical_cores, resolve_precision
 
-from conftest import PHOTOS
 
 THREEDOI = str(Path(sys.executable).parent / "threedoi")
 

@@ -42,16 +42,6 @@ def test_mask_iou_of_rasterised_polygons():
     np.testing.assert_allclose(iou, [128 * 192 / (384 * 192), 1.0, 0.0], rtol=1e-6)
 
 
-# ---------------------------------------------------------------- classification
-
-
-def test_classification_accuracy_over_labelled_instances():
-    assert metrics.classification_accuracy([0, 1, 2, 2], [0, 1, 1, metrics.IGNORE]) == pytest.approx(2 / 3)
-    assert metrics.classification_accuracy([0, 1], [metrics.IGNORE, metrics.IGNORE]) is None
-    # The authors' rigidity column: selected by another validity, an unlabelled instance counts as wrong.
-    assert metrics.classification_accuracy([1, 1, 0], [1, metrics.IGNORE, 0], valid=[True, True, True]) == pytest.approx(2 / 3)
-
-
 # ---------------------------------------------------------------- EA-score
 
 

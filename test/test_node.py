@@ -6,10 +6,8 @@ from __future__ import annotations
 import contextlib
 import json
 import re
-import time
 from collections.abc import Iterator
 
-import cv2
 import numpy as np
 import pytest
 from builtin_interfaces.msg import Time

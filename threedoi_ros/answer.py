@@ -6,7 +6,6 @@ Pure numpy/torch, shared by the ROS node and the offline tools; the message conv
 
 from __future__ import annotations
 
-from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np

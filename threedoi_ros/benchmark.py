@@ -160,15 +160,6 @@ def fidelity(exact: Predictor, fast: Predictor, photos: Sequence[np.ndarray], po
     )
 
 
-@dataclass(frozen=True)
-class Floor:
-    """The fast path's encoder against its arithmetic floor on this machine."""
-
-    encoder_gflop: float  # matrix-product FLOPs of one image encoding (encoder + depth decoder)
-    bf16_gflops: float  # bf16 GEMM rate measured now on the encoder's linear-layer shapes
-    floor_seconds: float
-
-
 @register_flop_formula(torch.ops.aten._scaled_dot_product_flash_attention_for_cpu)
 def _cpu_attention_flops(query_shape, key_shape, value_shape, *args, out_shape=None, **kwargs) -> int:
     """torch's counter knows the CUDA attention kernels only: q k^T and attn v for the CPU one."""
@@ -205,7 +196,7 @@ def peak_memory_of_path(checkpoint: Path, precision: str, image: Path, device: s
     code = (
         "import json, sys\n"
         "from threedoi_ros.benchmark import peak_rss_mib, query_points\n"
-        "from threedoi_ros.commands.common import read_rgb\n"
+        "from threedoi_ros.image_file import read_rgb\n"
         "from threedoi_ros.predictor import Predictor\n"
         f"p = Predictor.from_checkpoint({str(checkpoint)!r}, device={device!r}, precision={precision!r})\n"
         f"rgb = read_rgb({str(image)!r})\n"

@@ -15,7 +15,6 @@ import numpy as np
 from .axis import decode_axis, decode_axis_head, encode_axis
 from .postprocess import resize_maps
 
-IGNORE = -100  # a missing class label, as in the authors' tensors
 NORMALISE_EPS = 1e-12  # affordance maps are divided by (sum + this)
 ANGLE_EPS = 1e-5  # added to dx before the EA-score's atan
 DEPTH_RANGE = (1e-5, 1.0)  # predicted relative depth is clamped to this before the fit
@@ -51,22 +50,6 @@ def mask_iou(pred_masks: np.ndarray, gt_masks: np.ndarray) -> np.ndarray:
     union = np.logical_or(p, g).sum(axis=(1, 2)).astype(np.float32)
     with np.errstate(invalid="ignore", divide="ignore"):
         return inter / union
-
-
-def classification_accuracy(pred: object, gt: object, valid: object | None = None) -> float | None:
-    """Fraction of `valid` instances whose predicted class equals the label; None when none is valid.
-
-    `valid` defaults to "label present" (gt != IGNORE). Passing another mask reproduces the authors'
-    rigidity column, where instances with no label are selected and count as wrong.
-    """
-    p = np.asarray(pred, dtype=np.int64).reshape(-1)
-    g = np.asarray(gt, dtype=np.int64).reshape(-1)
-    if p.shape != g.shape:
-        raise ValueError(f"labels: {p.size} predictions for {g.size} ground-truth labels")
-    chosen = g != IGNORE if valid is None else np.asarray(valid, dtype=bool).reshape(-1)
-    if not chosen.any():
-        return None
-    return float((p[chosen] == g[chosen]).sum() / chosen.sum())
 
 
 @dataclass(frozen=True)

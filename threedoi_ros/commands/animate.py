@@ -19,9 +19,10 @@ from ..geometry.camera import DEFAULT_HFOV_RAD, Intrinsics
 from ..geometry.depth import MetricDepth, check_registered_size, metric_depth
 from ..geometry.interaction import FIXTURE, FREEFORM, Interaction3D, LiftSettings, lift_result
 from ..geometry.motion import DEFAULT_STEPS, MAX_ROTATION_RAD, MAX_TRANSLATION_M
+from ..image_file import read_rgb
 from ..overlay import describe
 from ..preprocess import validate_points
-from .common import CommandError, add_model_args, point_arg, read_rgb
+from .common import CommandError, add_model_args, point_arg
 
 ASPECT_TOLERANCE = 0.01  # camera info and image differ in aspect by more: a crop, not a resize
 

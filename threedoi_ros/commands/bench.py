@@ -15,7 +15,8 @@ from pathlib import Path
 
 import torch
 
-from .common import CommandError, read_rgb
+from ..image_file import read_rgb
+from .common import CommandError
 
 DEFAULT_IMAGES = Path(__file__).resolve().parents[2] / "test" / "data" / "images"
 

@@ -3,10 +3,7 @@
 from __future__ import annotations
 
 import argparse
-from pathlib import Path
 
-import cv2
-import numpy as np
 
 
 class CommandError(Exception):
@@ -23,17 +20,6 @@ def point_arg(text: str) -> tuple[float, float]:
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected X,Y in pixels, got {text!r}") from None
     return x, y
-
-
-def read_rgb(path: str | Path) -> np.ndarray:
-    """An image file as HxWx3 uint8 RGB (EXIF orientation applied), or CommandError."""
-    path = Path(path)
-    if not path.is_file():
-        raise CommandError(f"{path}: no such image file")
-    bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
-    if bgr is None:
-        raise CommandError(f"{path}: not a readable image (unknown format or corrupt)")
-    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
 
 
 def add_model_args(parser: argparse.ArgumentParser) -> None:

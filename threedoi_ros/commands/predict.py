@@ -10,7 +10,8 @@ import cv2
 import numpy as np
 
 from ..files import atomic_path, write_text_atomic
-from .common import CommandError, add_model_args, point_arg, read_rgb
+from ..image_file import read_rgb
+from .common import CommandError, add_model_args, point_arg
 
 SCHEMA = "threedoi_ros/predict"
 SCHEMA_VERSION = 1

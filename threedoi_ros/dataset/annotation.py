@@ -31,8 +31,6 @@ CLASSES = {"movable": MOVABLE, "rigid": RIGID, "articulation": ARTICULATION, "ac
 # Normalised coordinates may overshoot [0, 1] by this much (annotation tools round at borders).
 COORD_TOLERANCE = 1e-3
 
-SOURCES = ("AR", "EK", "taskonomy", "whirl", "other")
-
 
 class DatasetError(ValueError):
     """Bad data, naming the image (and the instance) it was found in."""

@@ -12,9 +12,9 @@ import os
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
-import cv2
 import numpy as np
 
+from ..image_file import read_rgb
 from .layout import INVALID_DEPTH, DepthGroundTruth, SplitImage, write_split
 
 
@@ -47,10 +47,8 @@ def synthetic_room_depth(
 
 
 def _photo_size(path: Path) -> tuple[int, int]:
-    image = cv2.imread(str(path), cv2.IMREAD_COLOR)
-    if image is None:
-        raise ValueError(f"demo data: cannot read photo {path}")
-    return image.shape[0], image.shape[1]
+    height, width = read_rgb(path).shape[:2]
+    return height, width
 
 
 def _depth_for(photo: Path, entry: Mapping) -> DepthGroundTruth | None:

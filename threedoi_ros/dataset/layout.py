@@ -28,6 +28,7 @@ import numpy as np
 import torch
 
 from ..files import atomic_path, write_text_atomic
+from ..image_file import ImageFileError, read_rgb
 from .annotation import DatasetError, ImageAnnotation, image_source, parse_entry
 
 SPLITS = ("train", "val", "test")
@@ -129,10 +130,10 @@ class DatasetImage:
 
     def read_rgb(self) -> np.ndarray:
         """HxWx3 uint8 RGB, or DatasetError naming the image."""
-        bgr = cv2.imread(str(self.path), cv2.IMREAD_COLOR)
-        if bgr is None:
-            raise DatasetError(self.name, f"cannot decode image {self.path}")
-        return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+        try:
+            return read_rgb(self.path)
+        except ImageFileError as exc:
+            raise DatasetError(self.name, exc.reason) from exc
 
     def read_depth(self) -> DepthGroundTruth | None:
         return None if self.depth_files is None else read_depth(self.depth_files, self.name)
