@@ -10,7 +10,7 @@ import torch
 
 import reference as ref
 from threedoi_ros.axis import decode_axis, encode_axis
-from threedoi_ros.network.image_encoder import relative_position_table, window_partition, window_unpartition
+from threedoi_ros.network.image_encoder import folded_attention, masked_attention, relative_position_table, window_partition, window_unpartition
 from threedoi_ros.network.prompt_encoder import PromptEncoder
 from threedoi_ros.postprocess import box_from_mask, low_res_to_model_frame, resize_maps
 from threedoi_ros.preprocess import image_to_input, points_to_model
@@ -231,3 +231,18 @@ def test_window_padding_with_the_bias_equals_projecting_zero_tokens():
         expected = qkv(padded_input)
         got, _ = window_partition(qkv(x), 14, fill=qkv.bias)
     torch.testing.assert_close(got, expected, rtol=1e-12, atol=1e-12)
+
+
+@pytest.mark.parametrize("batch, grid", [(1, 40), (6, 14)], ids=["global", "windows"])
+def test_both_forms_of_biased_attention_equal_the_explicit_softmax(batch, grid):
+    """The masked form (exact path) and the folded form (fast path) against softmax with the
+    bias written out, rel_h[i, row(j)] + rel_w[i, col(j)], in float64."""
+    torch.manual_seed(0)
+    length = grid * grid
+    q, k, v = (torch.randn(batch, 3, length, 16, dtype=torch.float64) for _ in range(3))
+    rel_h, rel_w = torch.randn(batch, 3, length, grid, dtype=torch.float64), torch.randn(batch, 3, length, grid, dtype=torch.float64)
+    rows, cols = torch.arange(length) // grid, torch.arange(length) % grid
+    bias = rel_h[..., rows] + rel_w[..., cols]
+    expected = torch.softmax(q @ k.transpose(-1, -2) / 4.0 + bias, dim=-1) @ v
+    torch.testing.assert_close(masked_attention(q, k, v, rel_h, rel_w), expected, rtol=1e-10, atol=1e-10)
+    torch.testing.assert_close(folded_attention(q, k, v, rel_h, rel_w), expected, rtol=1e-10, atol=1e-10)

@@ -65,7 +65,7 @@ def run(args: argparse.Namespace) -> int:
         t_exact = bm.time_path(exact, timed, args.repeats)
         t_fast = bm.time_path(fast, timed, args.repeats)
         agreement = bm.fidelity(exact, fast, photos, args.points)
-        flops = bm.encoder_flops(fast, timed)
+        flops = bm.encoder_flops(exact, timed)  # the model's arithmetic, not the fast path's folded attention
         rate = bm.bf16_gemm_rate()
 
     print(f"machine: {bm.cpu_model()}; torch {torch.__version__}; exact: {exact.describe()}; fast: {fast.describe()}")

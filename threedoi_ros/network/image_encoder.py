@@ -35,11 +35,17 @@ def rel_pos_terms(
     bias[i, j] = rel_h[i, row(j)] + rel_w[i, col(j)]: q_i . R_h[row(i) - row(j)] + q_i . R_w[col(i) - col(j)].
     """
     h, w = size
-    grid = q.reshape(*q.shape[:-2], h, w, q.shape[-1])
-    table_h = relative_position_table(h, rel_pos_h).to(q.dtype)
-    table_w = relative_position_table(w, rel_pos_w).to(q.dtype)
-    rel_h = torch.einsum("...hwc,hkc->...hwk", grid, table_h).reshape(*q.shape[:-1], h)
-    rel_w = torch.einsum("...hwc,wkc->...hwk", grid, table_w).reshape(*q.shape[:-1], w)
+    lead, channels = q.shape[:-2], q.shape[-1]
+    grid = q.reshape(-1, h, w, channels)
+    n = grid.shape[0]
+    table_h = relative_position_table(h, rel_pos_h).to(q.dtype).transpose(1, 2)
+    table_w = relative_position_table(w, rel_pos_w).to(q.dtype).transpose(1, 2)
+    # Batched over the query's row (column), as explicit matrix products: einsum plans badly
+    # for q as a strided view of the qkv projection (it expanded the table per head).
+    by_row = torch.bmm(grid.permute(1, 0, 2, 3).reshape(h, n * w, channels), table_h)
+    by_col = torch.bmm(grid.permute(2, 0, 1, 3).reshape(w, n * h, channels), table_w)
+    rel_h = by_row.view(h, n, w, h).permute(1, 0, 2, 3).reshape(*lead, h * w, h)
+    rel_w = by_col.view(w, n, h, w).permute(1, 2, 0, 3).reshape(*lead, h * w, w)
     return rel_h, rel_w
 
 
@@ -49,11 +55,18 @@ QUERY_CHUNK = 1024
 
 
 def biased_attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, rel_h: torch.Tensor, rel_w: torch.Tensor) -> torch.Tensor:
-    """softmax(q k^T / sqrt(d) + bias) v with the decomposed bias as an additive mask.
+    """softmax(q k^T / sqrt(d) + bias) v for (B, heads, L, d) tensors and the decomposed bias.
 
-    q, k, v are (B, heads, L, d). The fused kernel never materialises the softmax; the bias is
-    built one chunk of query rows at a time into one reused buffer.
+    Two exact forms; which is faster depends on the arithmetic (measured on AMX, per global
+    block: fp32 masked 0.38 s, folded 0.61 s; bf16 masked 0.19 s, folded 0.13 s).
     """
+    if q.dtype == torch.float32:
+        return masked_attention(q, k, v, rel_h, rel_w)
+    return folded_attention(q, k, v, rel_h, rel_w)
+
+
+def masked_attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, rel_h: torch.Tensor, rel_w: torch.Tensor) -> torch.Tensor:
+    """The bias as an additive mask, built one chunk of query rows at a time into one buffer."""
     length = q.shape[-2]
     out = torch.empty_like(q)
     buffer = q.new_empty((*rel_h.shape[:-2], min(QUERY_CHUNK, length), rel_h.shape[-1], rel_w.shape[-1]))
@@ -63,6 +76,24 @@ def biased_attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, rel_h: t
         torch.add(rel_h[..., rows, :, None], rel_w[..., rows, None, :], out=bias)
         out[..., rows, :] = F.scaled_dot_product_attention(q[..., rows, :], k, v, attn_mask=bias.flatten(-2))
     return out
+
+
+def folded_attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, rel_h: torch.Tensor, rel_w: torch.Tensor) -> torch.Tensor:
+    """The bias folded into the dot product, so the fused kernel runs without any mask.
+
+    bias[i, j] = rel_h[i, row(j)] + rel_w[i, col(j)] is the dot product of [rel_h_i, rel_w_i] with
+    the one-hot code of key j's row and column, so q' = [q / sqrt(d), rel_h, rel_w] against
+    k' = [k, one-hot] gives the biased logits at scale 1. v is zero-padded to the same width
+    because the fused CPU kernel needs one head size.
+    """
+    h, w = rel_h.shape[-1], rel_w.shape[-1]
+    length, dim = q.shape[-2], q.shape[-1]
+    key = torch.arange(length, device=q.device)
+    code = torch.cat([F.one_hot(key // w, h), F.one_hot(key % w, w)], dim=-1).to(q.dtype)
+    q_folded = torch.cat([q * dim**-0.5, rel_h, rel_w], dim=-1)
+    k_folded = torch.cat([k, code.expand(*k.shape[:-1], h + w)], dim=-1)
+    v_padded = F.pad(v, (0, h + w))
+    return F.scaled_dot_product_attention(q_folded, k_folded, v_padded, scale=1.0)[..., :dim]
 
 
 class Attention(nn.Module):
@@ -116,13 +147,17 @@ def window_partition(x: torch.Tensor, window: int, fill: torch.Tensor | None = N
 
 
 def window_unpartition(windows: torch.Tensor, window: int, padded: tuple[int, int], size: tuple[int, int]) -> torch.Tensor:
-    """Inverse of `window_partition`, dropping the padding."""
+    """Inverse of `window_partition`, dropping the padding.
+
+    Returned contiguous: a strided slice here made the next linear layer broadcast its weight
+    over 64 rows and run as a batched product (0.2 s per image).
+    """
     hp, wp = padded
     h, w = size
     batch = windows.shape[0] // ((hp // window) * (wp // window))
     x = windows.view(batch, hp // window, wp // window, window, window, -1)
     x = x.permute(0, 1, 3, 2, 4, 5).reshape(batch, hp, wp, -1)
-    return x[:, :h, :w, :]
+    return x[:, :h, :w, :].contiguous()
 
 
 class Block(nn.Module):
@@ -149,7 +184,7 @@ class PatchEmbed(nn.Module):
         self.proj = nn.Conv2d(3, embed_dim, kernel_size=patch, stride=patch)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.proj(x).permute(0, 2, 3, 1)
+        return self.proj(x).permute(0, 2, 3, 1).contiguous()
 
 
 class ImageEncoderViT(nn.Module):
