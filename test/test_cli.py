@@ -90,3 +90,19 @@ def test_predict_usage_errors_exit_2(tmp_path, tiny_checkpoint):
 def test_module_entry_point_matches_console_script():
     proc = subprocess.run([sys.executable, "-m", "threedoi_ros.cli", "--help"], capture_output=True, text=True)
     assert proc.returncode == 0 and "predict" in proc.stdout and "fetch-weights" in proc.stdout
+
+
+def test_bench_times_both_paths_and_prints_their_agreement(tmp_path, tiny_checkpoint):
+    photos = tmp_path / "photos"
+    photos.mkdir()
+    (photos / PHOTO.name).write_bytes(PHOTO.read_bytes())
+    proc = run("bench", "--checkpoint", str(tiny_checkpoint), "--images", str(photos), "--fast", "bf16", "--repeats", "1", "--points", "3")
+    assert proc.returncode == 0, proc.stderr
+    rows = {line.split("|")[1].strip(): [c.strip() for c in line.split("|")[2:-1]] for line in proc.stdout.splitlines() if line.startswith("| ")}
+    exact_s, fast_s, ratio = (float(v) for v in rows["image encoding (set_image)"][:3])
+    assert exact_s > 0 and fast_s > 0 and ratio == pytest.approx(fast_s / exact_s, abs=0.01)
+    assert 0.5 < float(rows["mask IoU, mean"][0]) <= 1.0 and "peak RSS MiB (own process)" in rows
+    assert "of the floor" in proc.stdout and "fast: cpu, bf16" in proc.stdout
+
+    empty = run("bench", "--checkpoint", str(tiny_checkpoint), "--images", str(tmp_path / "nothing"))
+    assert empty.returncode == 1 and "no .jpg/.png photos" in empty.stderr

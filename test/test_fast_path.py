@@ -30,9 +30,10 @@ def test_low_precision_encoder_agrees_with_fp32(tiny_checkpoint, tiny_predictor,
     encoder = fast.net.image_encoder
     assert encoder.blocks[0].attn.qkv.weight.dtype == encoder.neck[0].weight.dtype == fast.runtime.dtype
     assert encoder.blocks[0].norm1.weight.dtype == torch.float32 and encoder.pos_embed.dtype == torch.float32
-    for decoder in (fast.net.mask_decoder, fast.net.affordance_decoder):
-        assert decoder.transformer.layers[0].self_attn.q_proj.weight.dtype == torch.float32  # the heads' tokens stay exact
-        assert decoder.output_upscaling[0].weight.dtype == fast.runtime.dtype  # the maps' upscaling is fast
+    mask, affordance = fast.net.mask_decoder, fast.net.affordance_decoder
+    assert mask.transformer.layers[0].self_attn.q_proj.weight.dtype == torch.float32  # the heads' tokens stay exact
+    assert mask.output_upscaling[0].weight.dtype == fast.runtime.dtype  # the mask's upscaling is fast
+    assert {p.dtype for p in affordance.parameters()} == {fast.runtime.dtype}  # no head reads the affordance tokens
     assert fast.net.depth_decoder.output_upscaling[0].weight.dtype == torch.float32
 
     points = np.array([[100.0, 100.0], [960.0, 540.0], [1500.0, 900.0], [40.0, 1000.0]])

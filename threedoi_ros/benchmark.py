@@ -9,6 +9,7 @@ import statistics
 import subprocess
 import sys
 import time
+from collections import defaultdict
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -61,13 +62,14 @@ def query_points(rgb: np.ndarray, n: int, seed: int = 0) -> np.ndarray:
     return np.stack([rng.uniform(0, w - 1, n), rng.uniform(0, h - 1, n)], axis=1)
 
 
+def seconds(fn: Callable[[], object]) -> float:
+    start = time.perf_counter()
+    fn()
+    return time.perf_counter() - start
+
+
 def median_seconds(fn: Callable[[], object], repeats: int) -> float:
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - start)
-    return statistics.median(times)
+    return statistics.median(seconds(fn) for _ in range(repeats))
 
 
 @dataclass(frozen=True)
@@ -86,26 +88,26 @@ class PathTimes:
         return self.encode + self.five_queries
 
 
-def time_path(predictor: Predictor, rgb: np.ndarray, repeats: int) -> PathTimes:
+def time_paths(predictors: Sequence[Predictor], rgb: np.ndarray, repeats: int) -> list[PathTimes]:
+    """Median seconds of each predictor on one photo.
+
+    The predictors take turns within every repeat, so a machine whose speed drifts (a shared VM)
+    slows them alike and their ratios hold.
+    """
     points = {n: query_points(rgb, n, seed=n) for n in (1, 5, 15)}
-    predictor.set_image(rgb)  # warm-up: first-call allocations and kernel selection
-    predictor.predict(points[5])
-    encode = median_seconds(lambda: predictor.set_image(rgb), repeats)
-    decode, post, five = [], [], []
-    for _ in range(repeats):
-        start = time.perf_counter()
+    for predictor in predictors:  # warm-up: first-call allocations and kernel selection
+        predictor.set_image(rgb)
         predictor.predict(points[5])
-        five.append(time.perf_counter() - start)
-        decode.append(predictor.timings.decode / 5)
-        post.append(predictor.timings.postprocess)
-    return PathTimes(
-        encode=encode,
-        decode_per_query=statistics.median(decode),
-        postprocess=statistics.median(post),
-        five_queries=statistics.median(five),
-        predict_1=median_seconds(lambda: predictor.predict(points[1]), repeats),
-        predict_15=median_seconds(lambda: predictor.predict(points[15]), repeats),
-    )
+    samples: list[dict[str, list[float]]] = [defaultdict(list) for _ in predictors]
+    for _ in range(repeats):
+        for predictor, sample in zip(predictors, samples):
+            sample["encode"].append(seconds(lambda: predictor.set_image(rgb)))
+            sample["five_queries"].append(seconds(lambda: predictor.predict(points[5])))
+            sample["decode_per_query"].append(predictor.timings.decode / 5)
+            sample["postprocess"].append(predictor.timings.postprocess)
+            sample["predict_1"].append(seconds(lambda: predictor.predict(points[1])))
+            sample["predict_15"].append(seconds(lambda: predictor.predict(points[15])))
+    return [PathTimes(**{name: statistics.median(values) for name, values in sample.items()}) for sample in samples]
 
 
 @dataclass(frozen=True)

@@ -62,14 +62,13 @@ def run(args: argparse.Namespace) -> int:
         memory = {} if args.skip_memory else {p: bm.peak_memory_of_path(checkpoint, p, paths[0], args.device) for p in ("fp32", fast.precision)}
 
         timed = photos[0]
-        t_exact = bm.time_path(exact, timed, args.repeats)
-        t_fast = bm.time_path(fast, timed, args.repeats)
+        t_exact, t_fast = bm.time_paths([exact, fast], timed, args.repeats)
         agreement = bm.fidelity(exact, fast, photos, args.points)
         flops = bm.encoder_flops(exact, timed)  # the model's arithmetic, not the fast path's folded attention
         rate = bm.bf16_gemm_rate()
 
     print(f"machine: {bm.cpu_model()}; torch {torch.__version__}; exact: {exact.describe()}; fast: {fast.describe()}")
-    print(f"photo timed: {paths[0].name} ({timed.shape[1]}x{timed.shape[0]}); checkpoint load {load_s:.2f} s; median of {args.repeats} runs\n")
+    print(f"photo timed: {paths[0].name} ({timed.shape[1]}x{timed.shape[0]}); checkpoint load {load_s:.2f} s; median of {args.repeats} runs, the two paths taking turns\n")
     rows = []
     for name, attr, target_exact, target_fast in (
         ("image encoding (set_image)", "encode", "<= 5.0", "<= 1.0"),

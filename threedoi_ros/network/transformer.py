@@ -31,13 +31,21 @@ class Attention(nn.Module):
         return linear.weight.view(self.num_heads, -1, linear.weight.shape[1])
 
     def forward(self, q: torch.Tensor, k: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
-        """Plain attention; batch dimensions broadcast, so image tokens shared by every prompt
-        (batch 1) are projected once."""
-        q, k, v = self._heads(self.q_proj(q)), self._heads(self.k_proj(k)), self._heads(self.v_proj(v))
-        attn = (q @ k.transpose(-2, -1)) / math.sqrt(q.shape[-1])
-        out = attn.softmax(dim=-1) @ v
-        b, heads, n, c = out.shape
-        return self.out_proj(out.transpose(1, 2).reshape(b, n, heads * c))
+        """Plain attention. Image tokens shared by every prompt (batch 1) are projected once, and
+        the prompts' queries are stacked as rows against them: broadcasting the batch instead
+        would copy the shared keys and values once per prompt."""
+        batch, n, _ = q.shape
+        q = self._heads(self.q_proj(q))
+        q = q / math.sqrt(q.shape[-1])
+        k, v = self._heads(self.k_proj(k)), self._heads(self.v_proj(v))
+        heads, dim = q.shape[1], q.shape[3]
+        shared = k.shape[0] == 1 < batch
+        if shared:
+            q = q.transpose(0, 1).reshape(1, heads, batch * n, dim)
+        out = (q @ k.transpose(-2, -1)).softmax(dim=-1) @ v
+        if shared:
+            out = out.view(heads, batch, n, dim).transpose(0, 1)
+        return self.out_proj(out.transpose(1, 2).reshape(batch, n, heads * dim))
 
     def tokens_to_image(self, tokens: torch.Tensor, image_k: torch.Tensor, image_v: torch.Tensor) -> torch.Tensor:
         """`forward(tokens, image_k, image_v)` for a few tokens (N, T, C) over many image tokens
@@ -50,33 +58,36 @@ class Attention(nn.Module):
         """
         n, t, _ = tokens.shape
         q = self._heads(self.q_proj(tokens))  # (N, heads, T, d)
-        q_in = torch.einsum("nhtd,hdc->nhtc", q, self._head_weights(self.k_proj)).flatten(1, 2)
-        attn = ((q_in @ image_k.transpose(1, 2)) / math.sqrt(q.shape[-1])).softmax(dim=-1)  # (N, heads*T, L)
+        q_in = torch.einsum("nhtd,hdc->nhtc", q / math.sqrt(q.shape[-1]), self._head_weights(self.k_proj)).flatten(1, 2)
+        attn = (q_in @ image_k.transpose(1, 2)).softmax(dim=-1)  # (N, heads*T, L)
         mixed = (attn @ image_v).view(n, self.num_heads, t, -1)  # (N, heads, T, C)
         out = torch.einsum("nhtc,hdc->nhtd", mixed, self._head_weights(self.v_proj))
         out = out + self.v_proj.bias.view(self.num_heads, 1, -1)
         return self.out_proj(out.transpose(1, 2).reshape(n, t, -1))
 
-    def image_to_tokens(self, image_q: torch.Tensor, tokens_k: torch.Tensor, tokens_v: torch.Tensor) -> torch.Tensor:
-        """`forward(image_q, tokens_k, tokens_v)` for many image tokens (N or 1, L, C) over a few
-        tokens (N, T, C), without projecting the L image tokens in or out (every prompt gets its own
-        output, so projecting it would cost L per prompt even for shared image tokens).
+    def image_to_tokens(self, image_q: torch.Tensor, tokens_k: torch.Tensor, tokens_v: torch.Tensor, residual: torch.Tensor) -> torch.Tensor:
+        """`residual + forward(image_q, tokens_k, tokens_v)` for many image tokens (N or 1, L, C)
+        over a few tokens (N, T, C), without projecting the L image tokens in or out (every prompt
+        gets its own output, so projecting it would cost L per prompt even for shared image tokens).
 
         q . k = x . (W_q^T k) + b_q . k per head, and out_proj(concat_h sum_t a v) equals
         sum_h sum_t a (W_o^h v) + b_o, so both projections fold into the T * heads token side.
+        Each head's weights sum to one over the tokens, so b_o / heads added to every token's
+        W_o^h v gives b_o; with the scale and b_q . k on the token side too, the L x C output is
+        written once, by one product that also adds the residual.
         """
         n, length = tokens_k.shape[0], image_q.shape[1]
-        k = self._heads(self.k_proj(tokens_k))  # (N, heads, T, d)
+        k = self._heads(self.k_proj(tokens_k)) / math.sqrt(self.k_proj.out_features // self.num_heads)  # (N, heads, T, d)
         v = self._heads(self.v_proj(tokens_v))
         t = k.shape[2]
         k_in = torch.einsum("nhtd,hdc->nhtc", k, self._head_weights(self.q_proj)).flatten(1, 2)  # (N, heads*T, C)
         offset = torch.einsum("nhtd,hd->nht", k, self.q_proj.bias.view(self.num_heads, -1)).reshape(n, -1, 1)
-        logits = (k_in @ image_q.transpose(1, 2) + offset).view(n, self.num_heads, t, length)
+        logits = torch.baddbmm(offset, k_in, image_q.expand(n, -1, -1).transpose(1, 2)).view(n, self.num_heads, t, length)
         # softmax over the T tokens along dim -2: a last axis of length T would be far slower
-        attn = (logits / math.sqrt(k.shape[-1])).softmax(dim=-2).view(n, -1, length)  # (N, heads*T, L)
+        attn = logits.softmax(dim=-2).view(n, -1, length)  # (N, heads*T, L)
         w_out = self.out_proj.weight.view(self.out_proj.weight.shape[0], self.num_heads, -1)  # (C, heads, d)
-        v_out = torch.einsum("nhtd,chd->nhtc", v, w_out).flatten(1, 2)  # (N, heads*T, C)
-        return attn.transpose(1, 2) @ v_out + self.out_proj.bias
+        v_out = torch.einsum("nhtd,chd->nhtc", v, w_out).flatten(1, 2) + self.out_proj.bias / self.num_heads  # (N, heads*T, C)
+        return torch.baddbmm(residual, attn.transpose(1, 2), v_out)
 
 
 def _tokens_to_image(attn: Attention, tokens: torch.Tensor, image_k: torch.Tensor, image_v: torch.Tensor) -> torch.Tensor:
@@ -116,7 +127,7 @@ class TwoWayAttentionBlock(nn.Module):
         queries = self.norm3(queries + self.mlp(queries))
 
         q = queries + query_pe
-        keys = self.norm4(keys + self.cross_attn_image_to_token.image_to_tokens(k, q, queries))
+        keys = self.norm4(self.cross_attn_image_to_token.image_to_tokens(k, q, queries, residual=keys))
         return queries, keys
 
 
