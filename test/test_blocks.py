@@ -250,3 +250,9 @@ def test_both_forms_of_biased_attention_equal_the_explicit_softmax(batch, grid):
     expected = torch.softmax(q @ k.transpose(-1, -2) / 4.0 + bias, dim=-1) @ v
     torch.testing.assert_close(masked_attention(q, k, v, rel_h, rel_w), expected, rtol=1e-10, atol=1e-10)
     torch.testing.assert_close(folded_attention(q, k, v, rel_h, rel_w), expected, rtol=1e-10, atol=1e-10)
+    # bf16 builds the mask as a product with the one-hot position code instead of a broadcast sum
+    low = [x.bfloat16() for x in (q, k, v, rel_h, rel_w)]
+    bias = low[3].double()[..., rows] + low[4].double()[..., cols]
+    expected = torch.softmax(low[0].double() @ low[1].double().transpose(-1, -2) / 4.0 + bias, dim=-1) @ low[2].double()
+    for form in (masked_attention, folded_attention):
+        torch.testing.assert_close(form(*low).double(), expected, rtol=0.0, atol=0.05)

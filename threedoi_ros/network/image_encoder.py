@@ -57,25 +57,46 @@ QUERY_CHUNK = 1024
 def biased_attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, rel_h: torch.Tensor, rel_w: torch.Tensor) -> torch.Tensor:
     """softmax(q k^T / sqrt(d) + bias) v for (B, heads, L, d) tensors and the decomposed bias.
 
-    Two exact forms; which is faster depends on the arithmetic (measured on AMX, per global
-    block: fp32 masked 0.38 s, folded 0.61 s; bf16 masked 0.19 s, folded 0.13 s).
+    Two exact forms; which is faster depends on the arithmetic and the length (measured on AMX,
+    per block: global fp32 masked 0.38 s, folded 0.61 s; global bf16 masked 0.19 s, folded
+    0.13 s; 14x14 windows bf16 masked 17 ms, folded 30 ms).
     """
-    if q.dtype == torch.float32:
-        return masked_attention(q, k, v, rel_h, rel_w)
-    return folded_attention(q, k, v, rel_h, rel_w)
+    if q.dtype != torch.float32 and q.shape[-2] > FOLD_MIN_LENGTH:
+        return folded_attention(q, k, v, rel_h, rel_w)
+    return masked_attention(q, k, v, rel_h, rel_w)
+
+
+# The fast path folds the bias into q and k for global attention only (4096 tokens), where the
+# mask would be heads x 4096 x 4096; a 14x14 window's mask is small and cheaper than the wider heads.
+FOLD_MIN_LENGTH = 1024
 
 
 def masked_attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, rel_h: torch.Tensor, rel_w: torch.Tensor) -> torch.Tensor:
-    """The bias as an additive mask, built one chunk of query rows at a time into one buffer."""
+    """The bias as an additive mask, built one chunk of query rows at a time into one buffer.
+
+    In float32 the mask is a broadcast sum; in bf16/fp16 that broadcast is ten times slower than
+    the same sum as a product with the keys' one-hot position code, which gives identical bits
+    (each entry adds exactly two terms) on the matrix units.
+    """
+    h, w = rel_h.shape[-1], rel_w.shape[-1]
     length = q.shape[-2]
+    code = None if q.dtype == torch.float32 else position_code(h, w, q.dtype, q.device)
     out = torch.empty_like(q)
-    buffer = q.new_empty((*rel_h.shape[:-2], min(QUERY_CHUNK, length), rel_h.shape[-1], rel_w.shape[-1]))
+    buffer = q.new_empty((*rel_h.shape[:-2], min(QUERY_CHUNK, length), h, w)) if code is None else None
     for start in range(0, length, QUERY_CHUNK):
         rows = slice(start, min(start + QUERY_CHUNK, length))
-        bias = buffer[..., : rows.stop - rows.start, :, :]
-        torch.add(rel_h[..., rows, :, None], rel_w[..., rows, None, :], out=bias)
-        out[..., rows, :] = F.scaled_dot_product_attention(q[..., rows, :], k, v, attn_mask=bias.flatten(-2))
+        if buffer is None:
+            bias = torch.cat([rel_h[..., rows, :], rel_w[..., rows, :]], dim=-1) @ code.T
+        else:
+            bias = torch.add(rel_h[..., rows, :, None], rel_w[..., rows, None, :], out=buffer[..., : rows.stop - rows.start, :, :]).flatten(-2)
+        out[..., rows, :] = F.scaled_dot_product_attention(q[..., rows, :], k, v, attn_mask=bias)
     return out
+
+
+def position_code(h: int, w: int, dtype: torch.dtype, device: torch.device) -> torch.Tensor:
+    """(h * w, h + w): for each token of an h x w grid, the one-hot codes of its row and column."""
+    token = torch.arange(h * w, device=device)
+    return torch.cat([F.one_hot(token // w, h), F.one_hot(token % w, w)], dim=-1).to(dtype)
 
 
 def folded_attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, rel_h: torch.Tensor, rel_w: torch.Tensor) -> torch.Tensor:
@@ -87,9 +108,8 @@ def folded_attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, rel_h: t
     because the fused CPU kernel needs one head size.
     """
     h, w = rel_h.shape[-1], rel_w.shape[-1]
-    length, dim = q.shape[-2], q.shape[-1]
-    key = torch.arange(length, device=q.device)
-    code = torch.cat([F.one_hot(key // w, h), F.one_hot(key % w, w)], dim=-1).to(q.dtype)
+    dim = q.shape[-1]
+    code = position_code(h, w, q.dtype, q.device)
     q_folded = torch.cat([q * dim**-0.5, rel_h, rel_w], dim=-1)
     k_folded = torch.cat([k, code.expand(*k.shape[:-1], h + w)], dim=-1)
     v_padded = F.pad(v, (0, h + w))
