@@ -256,3 +256,19 @@ def test_both_forms_of_biased_attention_equal_the_explicit_softmax(batch, grid):
     expected = torch.softmax(low[0].double() @ low[1].double().transpose(-1, -2) / 4.0 + bias, dim=-1) @ low[2].double()
     for form in (masked_attention, folded_attention):
         torch.testing.assert_close(form(*low).double(), expected, rtol=0.0, atol=0.05)
+
+
+@pytest.mark.parametrize("act", [None, torch.nn.GELU(), torch.nn.ReLU()], ids=["none", "gelu", "relu"])
+def test_bf16_linear_with_its_epilogue_equals_linear_then_activation(act):
+    from threedoi_ros.network import layers
+
+    assert layers._HAS_ONEDNN_LINEAR  # the x86 CPU build has oneDNN: the fused call is the one under test
+    torch.manual_seed(0)
+    layer = torch.nn.Linear(96, 200).bfloat16()
+    x = torch.randn(2, 7, 96)
+    with torch.no_grad():
+        reference = torch.nn.functional.linear(x.bfloat16().double(), layer.weight.double(), layer.bias.double())
+        reference = reference if act is None else act(reference)
+        got = layers.linear(x, layer.weight, layer.bias, act)
+    assert got.dtype == torch.bfloat16 and got.shape == (2, 7, 200)
+    torch.testing.assert_close(got.double(), reference, rtol=0.02, atol=0.02)

@@ -11,7 +11,7 @@ from torch import nn
 from torch.nn import functional as F
 
 from .config import EncoderConfig
-from .layers import LayerNorm2d, MLPBlock
+from .layers import LayerNorm2d, MLPBlock, linear
 
 
 def relative_position_table(size: int, rel_pos: torch.Tensor) -> torch.Tensor:
@@ -134,7 +134,7 @@ class Attention(nn.Module):
         """Normalised tokens (B, H, W, C) -> attention output (B, H, W, C), before the residual,
         computed in the dtype of the weights (see `set_compute_dtype`)."""
         h, w = x.shape[1], x.shape[2]
-        qkv = self.qkv(x.to(self.qkv.weight.dtype))
+        qkv = linear(x, self.qkv.weight, self.qkv.bias)
         if self.window:
             # The padded tokens are zeros, so their q, k, v are the qkv bias: fill them in
             # directly rather than running the projection on them.
@@ -142,7 +142,7 @@ class Attention(nn.Module):
         out = self._attend(qkv)
         if self.window:
             out = window_unpartition(out, self.window, padded, (h, w))
-        return self.proj(out)
+        return linear(out, self.proj.weight, self.proj.bias)
 
     def _attend(self, qkv: torch.Tensor) -> torch.Tensor:
         batch, gh, gw, _ = qkv.shape

@@ -24,6 +24,28 @@ class LayerNorm2d(nn.Module):
         return self.weight[:, None, None] * x + self.bias[:, None, None]
 
 
+# oneDNN's names for the activations it can run as the epilogue of a matrix product
+_EPILOGUES = {nn.GELU: ("gelu", "none"), nn.ReLU: ("relu", "")}
+
+
+def linear(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor, act: nn.Module | None = None) -> torch.Tensor:
+    """act(x W^T + b) in the weight's dtype, for a (out, in) weight as nn.Linear stores it.
+
+    On the CPU in bf16 this is one oneDNN call with the bias and the activation in its epilogue:
+    torch's linear first copies the bias into every output row, and the activation is another
+    pass over the output (together about 0.1 s of a 1.5 s ViT-B encoding).
+    """
+    x = x.to(weight.dtype)
+    if x.device.type == "cpu" and x.dtype == torch.bfloat16 and _HAS_ONEDNN_LINEAR and (act is None or type(act) in _EPILOGUES):
+        attr, algorithm = _EPILOGUES[type(act)] if act is not None else ("none", "")
+        return torch.ops.mkldnn._linear_pointwise(x, weight, bias, attr, [], algorithm)
+    y = F.linear(x, weight, bias)
+    return y if act is None else act(y)
+
+
+_HAS_ONEDNN_LINEAR = torch.backends.mkldnn.is_available() and hasattr(torch.ops.mkldnn, "_linear_pointwise")
+
+
 class MLPBlock(nn.Module):
     """Two linear layers with an activation between them (`lin1`, `lin2` in the state dict)."""
 
@@ -34,7 +56,7 @@ class MLPBlock(nn.Module):
         self.act = act()
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.lin2(self.act(self.lin1(x.to(self.lin1.weight.dtype))))
+        return linear(linear(x, self.lin1.weight, self.lin1.bias, self.act), self.lin2.weight, self.lin2.bias)
 
 
 class MLP(nn.Module):
