@@ -31,8 +31,15 @@ def low_res_to_model_frame(maps: torch.Tensor, size: tuple[int, int]) -> torch.T
     """(N, 256, 256) maps over the padded square -> (N, *size) over the 768x1024 model frame.
 
     What the authors do (bilinear up to 1024x1024, keep the top 768 rows, i.e. the unpadded image,
-    bilinear to `size`) in one step, without the 1024x1024 intermediate.
+    bilinear to `size`) in one step, without the 1024x1024 intermediate. At the model frame's own
+    size the last resize is the identity, and the chain is a 4x upsampling of just the low-res rows
+    that the kept rows read (a tenth of the arithmetic of the two matrices).
     """
+    if tuple(size) == (MODEL_HEIGHT, MODEL_WIDTH):
+        scale = MODEL_WIDTH // LOW_RES
+        read = MODEL_HEIGHT // scale + 1  # the last kept row interpolates between rows 191 and 192
+        up = F.interpolate(maps[:, None, :read].float(), size=(read * scale, MODEL_WIDTH), mode="bilinear", align_corners=False)
+        return up[:, 0, :MODEL_HEIGHT]
     rows, cols = _frame_operators(tuple(size), str(maps.device))
     return rows @ maps.float() @ cols.T
 
