@@ -43,7 +43,16 @@ def linear(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor, act: nn.Mo
     return y if act is None else act(y)
 
 
-_HAS_ONEDNN_LINEAR = torch.backends.mkldnn.is_available() and hasattr(torch.ops.mkldnn, "_linear_pointwise")
+def _onednn_bf16_linear() -> bool:
+    """oneDNN's fused linear exists in this torch build and runs bf16 natively on this CPU
+    (elsewhere torch's own linear is the safe choice)."""
+    ops = torch.ops.mkldnn
+    if not (torch.backends.mkldnn.is_available() and hasattr(ops, "_linear_pointwise") and hasattr(ops, "_is_mkldnn_bf16_supported")):
+        return False
+    return bool(ops._is_mkldnn_bf16_supported())
+
+
+_HAS_ONEDNN_LINEAR = _onednn_bf16_linear()
 
 
 class MLPBlock(nn.Module):
