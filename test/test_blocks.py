@@ -272,3 +272,22 @@ def test_bf16_linear_with_its_epilogue_equals_linear_then_activation(act):
         got = layers.linear(x, layer.weight, layer.bias, act)
     assert got.dtype == torch.bfloat16 and got.shape == (2, 7, 200)
     torch.testing.assert_close(got.double(), reference, rtol=0.02, atol=0.02)
+
+
+def test_decoders_upscale_only_the_rows_the_model_frame_reads(tiny_predictor):
+    from threedoi_ros.network.config import LOW_RES_ROWS_USED
+
+    net = tiny_predictor.net
+    torch.manual_seed(0)
+    embedding, positions = torch.randn(1, 256, 64, 64), net.prompt_encoder.dense_pe()
+    sparse = net.prompt_encoder.embed_points(torch.tensor([[100.0, 200.0], [900.0, 700.0]]))
+    dense = net.prompt_encoder.dense_embedding()
+    with torch.no_grad():
+        full = net.affordance_decoder(embedding, positions, sparse, dense).low_res_logits
+        top = net.affordance_decoder(embedding, positions, sparse, dense, rows=LOW_RES_ROWS_USED).low_res_logits
+    assert full.shape == (2, 256, 256) and top.shape == (2, 196, 256)
+    torch.testing.assert_close(top, full[:, :196], rtol=0, atol=0)
+    for size in ((768, 1024), (192, 256)):
+        torch.testing.assert_close(low_res_to_model_frame(top, size), low_res_to_model_frame(full, size), rtol=0, atol=0)
+    with pytest.raises(ValueError, match="top 193 rows, got 192"):
+        low_res_to_model_frame(full[:, :192], (768, 1024))

@@ -8,7 +8,7 @@ import numpy as np
 import torch
 from torch.nn import functional as F
 
-from .network.config import LOW_RES, MODEL_HEIGHT, MODEL_WIDTH
+from .network.config import LOW_RES, LOW_RES_ROWS_USED, MODEL_HEIGHT, MODEL_WIDTH
 
 
 @functools.lru_cache(maxsize=8)
@@ -28,20 +28,23 @@ def _frame_operators(size: tuple[int, int], device: str) -> tuple[torch.Tensor, 
 
 
 def low_res_to_model_frame(maps: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
-    """(N, 256, 256) maps over the padded square -> (N, *size) over the 768x1024 model frame.
+    """(N, R, 256) maps over the padded square -> (N, *size) over the 768x1024 model frame, for
+    the top R >= 193 of the 256 rows (the frame reads no others).
 
     What the authors do (bilinear up to 1024x1024, keep the top 768 rows, i.e. the unpadded image,
     bilinear to `size`) in one step, without the 1024x1024 intermediate. At the model frame's own
     size the last resize is the identity, and the chain is a 4x upsampling of just the low-res rows
     that the kept rows read (a tenth of the arithmetic of the two matrices).
     """
+    if maps.shape[-2] < LOW_RES_ROWS_USED:
+        raise ValueError(f"maps: the model frame reads the top {LOW_RES_ROWS_USED} rows, got {maps.shape[-2]}")
+    maps = maps[:, :LOW_RES_ROWS_USED].float()
     if tuple(size) == (MODEL_HEIGHT, MODEL_WIDTH):
         scale = MODEL_WIDTH // LOW_RES
-        read = MODEL_HEIGHT // scale + 1  # the last kept row interpolates between rows 191 and 192
-        up = F.interpolate(maps[:, None, :read].float(), size=(read * scale, MODEL_WIDTH), mode="bilinear", align_corners=False)
+        up = F.interpolate(maps[:, None], size=(LOW_RES_ROWS_USED * scale, MODEL_WIDTH), mode="bilinear", align_corners=False)
         return up[:, 0, :MODEL_HEIGHT]
     rows, cols = _frame_operators(tuple(size), str(maps.device))
-    return rows @ maps.float() @ cols.T
+    return rows[:, :LOW_RES_ROWS_USED] @ maps @ cols.T
 
 
 def resize_maps(maps: np.ndarray, size: tuple[int, int]) -> np.ndarray:

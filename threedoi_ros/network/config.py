@@ -38,5 +38,8 @@ MODEL_HEIGHT = 768
 MODEL_WIDTH = 1024
 DECODER_DIM = 256
 LOW_RES = 256
+# The low-res rows that reach the model frame: its 768 of the 1024 upsampled rows read low-res rows
+# 0..192 (the last through bilinear interpolation); the rows below are the padding under the image.
+LOW_RES_ROWS_USED = MODEL_HEIGHT * LOW_RES // MODEL_WIDTH + 1
 AFFORDANCE_HEIGHT = 192
 AFFORDANCE_WIDTH = 256

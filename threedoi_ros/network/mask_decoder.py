@@ -30,7 +30,7 @@ PROPERTY_HEADS: dict[str, int] = {
 class DecoderOutput:
     """Raw outputs for a batch of N prompts; `properties` is empty without property heads."""
 
-    low_res_logits: torch.Tensor  # (N, 256, 256), mask output 0
+    low_res_logits: torch.Tensor  # (N, 256, 256), mask output 0; the top rows only if asked
     properties: dict[str, torch.Tensor]  # head name -> (N, k)
 
 
@@ -62,11 +62,13 @@ class MaskDecoder(nn.Module):
         image_pe: torch.Tensor,
         sparse_prompt: torch.Tensor,
         dense_prompt: torch.Tensor,
+        rows: int | None = None,
     ) -> DecoderOutput:
         """image_embedding (1, C, h, w), image_pe (1, C, h, w), sparse (N, T, C), dense (1, C, h, w).
 
         The image side is shared by the N prompts (not copied N times). Inputs are cast to the
-        dtype of the decoder's weights (float32, or bf16/fp16 on the fast path).
+        dtype of the decoder's weights (float32, or bf16/fp16 on the fast path). `rows` limits the
+        upscaling to the top rows of the low-res map that are used (all 4h by default).
         """
         dtype = self.iou_token.weight.dtype  # the transformer's
         n = sparse_prompt.shape[0]
@@ -80,7 +82,8 @@ class MaskDecoder(nn.Module):
         mask_token_out = hs[:, 1, :]  # mask token 0: the single-mask output
 
         hyper = self.output_hypernetworks_mlps[0](mask_token_out.to(self.output_hypernetworks_mlps[0].layers[0].weight.dtype))
-        logits = self.mask_logits(keys.reshape(n, h, w, c), hyper).float()
+        token_rows = h if rows is None else min(h, -(-rows // 4))  # each token row upscales to 4 rows
+        logits = self.mask_logits(keys.reshape(n, h, w, c)[:, :token_rows], hyper).float()
         properties = {name: getattr(self, name)(mask_token_out) for name in self.property_names}
         return DecoderOutput(low_res_logits=logits, properties=properties)
 

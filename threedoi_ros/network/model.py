@@ -12,7 +12,7 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
-from .config import DECODER_DIM, VIT_B, EncoderConfig
+from .config import DECODER_DIM, LOW_RES_ROWS_USED, VIT_B, EncoderConfig
 from .image_encoder import ImageEncoderViT
 from .mask_decoder import MaskDecoder
 from .prompt_encoder import PromptEncoder
@@ -30,8 +30,8 @@ class ImageContext:
 class QueryOutputs:
     """Raw network outputs for N queries on one image (low-resolution maps, head logits)."""
 
-    mask_logits: torch.Tensor  # (N, 256, 256)
-    affordance_logits: torch.Tensor  # (N, 256, 256)
+    mask_logits: torch.Tensor  # (N, 196, 256): the rows of the 256x256 map that the model frame reads
+    affordance_logits: torch.Tensor  # (N, 196, 256)
     movable: torch.Tensor  # (N, 3)
     rigid: torch.Tensor  # (N, 2)
     articulation: torch.Tensor  # (N, 3), the checkpoint's `kinematic_embed`
@@ -56,10 +56,11 @@ class ThreeDOINet(nn.Module):
         return ImageContext(embedding=self.image_encoder(image), positions=self.prompt_encoder.dense_pe())
 
     def decode_depth(self, context: ImageContext) -> torch.Tensor:
-        """(1, 256, 256) low-resolution relative depth, prompted by the learned depth query."""
+        """(1, 196, 256) low-resolution relative depth (the rows the model frame reads), prompted by
+        the learned depth query."""
         sparse = self.depth_query.weight.unsqueeze(0)
         dense = torch.zeros_like(context.embedding)
-        return self.depth_decoder(context.embedding, context.positions, sparse, dense).low_res_logits
+        return self.depth_decoder(context.embedding, context.positions, sparse, dense, rows=LOW_RES_ROWS_USED).low_res_logits
 
     def decode_queries(self, context: ImageContext, points: torch.Tensor) -> QueryOutputs:
         """Query points (N, 2), pixels (x, y) of the padded input -> per-query outputs.
@@ -68,8 +69,9 @@ class ThreeDOINet(nn.Module):
         """
         sparse = self.prompt_encoder.embed_points(points)
         dense = self.prompt_encoder.dense_embedding()
-        masks = self.mask_decoder(context.embedding, context.positions, sparse, dense)
-        affordance = self.affordance_decoder(context.embedding, context.positions, sparse, dense)
+        # The padding under the image is cropped from the model frame: upscale only what it reads.
+        masks = self.mask_decoder(context.embedding, context.positions, sparse, dense, rows=LOW_RES_ROWS_USED)
+        affordance = self.affordance_decoder(context.embedding, context.positions, sparse, dense, rows=LOW_RES_ROWS_USED)
         heads = masks.properties
         return QueryOutputs(
             mask_logits=masks.low_res_logits,
