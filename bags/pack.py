@@ -16,9 +16,8 @@ from pathlib import Path
 
 import numpy as np
 
-from threedoi_ros.dataset import DatasetError, DatasetImage, DatasetSplit, ImageAnnotation
+from threedoi_ros.dataset import DatasetError, DatasetImage, DatasetSplit, ImageAnnotation, read_image
 from threedoi_ros.geometry import Intrinsics
-from threedoi_ros.image_file import ImageFileError, read_rgb
 
 from . import content, topics
 from .bagfile import BagError, BagWriter, bag_qos, create_bag
@@ -89,10 +88,7 @@ def dataset_frame(image: DatasetImage, compressed: bool) -> Frame:
 
 def folder_frame(path: Path, points: Sequence[tuple[float, float]], intrinsics: Intrinsics | None, compressed: bool) -> Frame:
     """A user's image: the given pixels, the given calibration (or the default), no ground truth."""
-    try:
-        rgb = read_rgb(path)
-    except ImageFileError as exc:
-        raise DatasetError(path.name, exc.reason) from exc
+    rgb = read_image(path, path.name)
     height, width = rgb.shape[:2]
     outside = [p for p in points if not (0 <= p[0] < width and 0 <= p[1] < height)]
     if outside:

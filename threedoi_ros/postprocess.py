@@ -13,15 +13,16 @@ from .network.config import LOW_RES, LOW_RES_ROWS_USED, MODEL_HEIGHT, MODEL_WIDT
 
 @functools.lru_cache(maxsize=8)
 def _frame_operators(size: tuple[int, int], device: str) -> tuple[torch.Tensor, torch.Tensor]:
-    """Row (size[0], 256) and column (size[1], 256) matrices of the authors' resampling chain.
+    """Row (size[0], 193) and column (size[1], 256) matrices of the authors' resampling chain.
 
     Bilinear resampling is separable and linear, so "up to 1024x1024, keep the top 768 rows,
     resize to `size`" is rows @ map @ cols.T. The matrices are that chain applied to the identity,
-    built in float64 once per size.
+    built in float64 once per size; the row matrix keeps only the low-res rows the frame reads
+    (its other columns are zero).
     """
     eye = torch.eye(LOW_RES, dtype=torch.float64)[None, None]
     rows = F.interpolate(eye, size=(MODEL_WIDTH, LOW_RES), mode="bilinear", align_corners=False)[..., :MODEL_HEIGHT, :]
-    rows = F.interpolate(rows, size=(size[0], LOW_RES), mode="bilinear", align_corners=False)[0, 0]
+    rows = F.interpolate(rows, size=(size[0], LOW_RES), mode="bilinear", align_corners=False)[0, 0, :, :LOW_RES_ROWS_USED]
     cols = F.interpolate(eye, size=(LOW_RES, MODEL_WIDTH), mode="bilinear", align_corners=False)
     cols = F.interpolate(cols, size=(LOW_RES, size[1]), mode="bilinear", align_corners=False)[0, 0].T
     return rows.float().to(device), cols.float().to(device)
@@ -44,7 +45,7 @@ def low_res_to_model_frame(maps: torch.Tensor, size: tuple[int, int]) -> torch.T
         up = F.interpolate(maps[:, None], size=(LOW_RES_ROWS_USED * scale, MODEL_WIDTH), mode="bilinear", align_corners=False)
         return up[:, 0, :MODEL_HEIGHT]
     rows, cols = _frame_operators(tuple(size), str(maps.device))
-    return rows[:, :LOW_RES_ROWS_USED] @ maps @ cols.T
+    return rows @ maps @ cols.T
 
 
 def resize_maps(maps: np.ndarray, size: tuple[int, int]) -> np.ndarray:

@@ -1,9 +1,8 @@
-"""Pieces shared by several subcommands: argument types, image reading, the error type."""
+"""Pieces shared by several subcommands: argument types, the model options, the error type."""
 
 from __future__ import annotations
 
 import argparse
-
 
 
 class CommandError(Exception):

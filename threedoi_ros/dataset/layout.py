@@ -94,6 +94,14 @@ def _read_png(path: Path, image: str, what: str) -> np.ndarray:
     return data if data.ndim == 2 else data[..., 0]
 
 
+def read_image(path: Path, image: str) -> np.ndarray:
+    """HxWx3 uint8 RGB of a dataset image, or DatasetError naming the image."""
+    try:
+        return read_rgb(path)
+    except ImageFileError as exc:
+        raise DatasetError(image, exc.reason) from exc
+
+
 def read_depth(files: DepthFiles, image: str) -> DepthGroundTruth:
     """Depth PNG / 512 in metres, -1 where mask_valid < 127; errors name the image."""
     depth = _read_png(files.depth, image, "depth").astype(np.float64) / DEPTH_UNITS_PER_METRE
@@ -130,10 +138,7 @@ class DatasetImage:
 
     def read_rgb(self) -> np.ndarray:
         """HxWx3 uint8 RGB, or DatasetError naming the image."""
-        try:
-            return read_rgb(self.path)
-        except ImageFileError as exc:
-            raise DatasetError(self.name, exc.reason) from exc
+        return read_image(self.path, self.name)
 
     def read_depth(self) -> DepthGroundTruth | None:
         return None if self.depth_files is None else read_depth(self.depth_files, self.name)

@@ -85,7 +85,7 @@ def masked_attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, rel_h: t
     buffer = q.new_empty((*rel_h.shape[:-2], min(QUERY_CHUNK, length), h, w)) if code is None else None
     for start in range(0, length, QUERY_CHUNK):
         rows = slice(start, min(start + QUERY_CHUNK, length))
-        if buffer is None:
+        if code is not None:
             bias = torch.cat([rel_h[..., rows, :], rel_w[..., rows, :]], dim=-1) @ code.T
         else:
             bias = torch.add(rel_h[..., rows, :, None], rel_w[..., rows, None, :], out=buffer[..., : rows.stop - rows.start, :, :]).flatten(-2)

@@ -28,6 +28,18 @@ class LayerNorm2d(nn.Module):
 _EPILOGUES = {nn.GELU: ("gelu", "none"), nn.ReLU: ("relu", "")}
 
 
+def _onednn_bf16_linear() -> bool:
+    """oneDNN's fused linear exists in this torch build and runs bf16 natively on this CPU
+    (elsewhere torch's own linear is the safe choice)."""
+    ops = torch.ops.mkldnn
+    if not (torch.backends.mkldnn.is_available() and hasattr(ops, "_linear_pointwise") and hasattr(ops, "_is_mkldnn_bf16_supported")):
+        return False
+    return bool(ops._is_mkldnn_bf16_supported())
+
+
+_HAS_ONEDNN_LINEAR = _onednn_bf16_linear()
+
+
 def linear(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor, act: nn.Module | None = None) -> torch.Tensor:
     """act(x W^T + b) in the weight's dtype, for a (out, in) weight as nn.Linear stores it.
 
@@ -41,18 +53,6 @@ def linear(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor, act: nn.Mo
         return torch.ops.mkldnn._linear_pointwise(x, weight, bias, attr, [], algorithm)
     y = F.linear(x, weight, bias)
     return y if act is None else act(y)
-
-
-def _onednn_bf16_linear() -> bool:
-    """oneDNN's fused linear exists in this torch build and runs bf16 natively on this CPU
-    (elsewhere torch's own linear is the safe choice)."""
-    ops = torch.ops.mkldnn
-    if not (torch.backends.mkldnn.is_available() and hasattr(ops, "_linear_pointwise") and hasattr(ops, "_is_mkldnn_bf16_supported")):
-        return False
-    return bool(ops._is_mkldnn_bf16_supported())
-
-
-_HAS_ONEDNN_LINEAR = _onednn_bf16_linear()
 
 
 class MLPBlock(nn.Module):

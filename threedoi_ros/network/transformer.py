@@ -77,7 +77,8 @@ class Attention(nn.Module):
         written once, by one product that also adds the residual.
         """
         n, length = tokens_k.shape[0], image_q.shape[1]
-        k = self._heads(self.k_proj(tokens_k)) / math.sqrt(self.k_proj.out_features // self.num_heads)  # (N, heads, T, d)
+        k = self._heads(self.k_proj(tokens_k))  # (N, heads, T, d)
+        k = k / math.sqrt(k.shape[-1])
         v = self._heads(self.v_proj(tokens_v))
         t = k.shape[2]
         k_in = torch.einsum("nhtd,hdc->nhtc", k, self._head_weights(self.q_proj)).flatten(1, 2)  # (N, heads*T, C)
