@@ -83,9 +83,13 @@ class Attention(nn.Module):
         t = k.shape[2]
         k_in = torch.einsum("nhtd,hdc->nhtc", k, self._head_weights(self.q_proj)).flatten(1, 2)  # (N, heads*T, C)
         offset = torch.einsum("nhtd,hd->nht", k, self.q_proj.bias.view(self.num_heads, -1)).reshape(n, -1, 1)
-        logits = torch.baddbmm(offset, k_in, image_q.expand(n, -1, -1).transpose(1, 2)).view(n, self.num_heads, t, length)
+        if image_q.shape[0] == 1 < n:  # shared image tokens: one product for all prompts' rows (the
+            # batched bf16 product copies the broadcast image once per prompt: 7 ms of 5 queries)
+            logits = torch.addmm(offset.view(-1, 1), k_in.reshape(-1, k_in.shape[-1]), image_q[0].T)
+        else:
+            logits = torch.baddbmm(offset, k_in, image_q.transpose(1, 2))
         # softmax over the T tokens along dim -2: a last axis of length T would be far slower
-        attn = logits.softmax(dim=-2).view(n, -1, length)  # (N, heads*T, L)
+        attn = logits.view(n, self.num_heads, t, length).softmax(dim=-2).view(n, -1, length)  # (N, heads*T, L)
         w_out = self.out_proj.weight.view(self.out_proj.weight.shape[0], self.num_heads, -1)  # (C, heads, d)
         v_out = torch.einsum("nhtd,chd->nhtc", v, w_out).flatten(1, 2) + self.out_proj.bias / self.num_heads  # (N, heads*T, C)
         return torch.baddbmm(residual, attn.transpose(1, 2), v_out)
