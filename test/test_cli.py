@@ -103,6 +103,9 @@ def test_bench_times_both_paths_and_prints_their_agreement(tmp_path, tiny_checkp
     assert exact_s > 0 and fast_s > 0 and ratio == pytest.approx(fast_s / exact_s, abs=0.01)
     assert 0.5 < float(rows["mask IoU, mean"][0]) <= 1.0 and "peak RSS MiB (own process)" in rows
     assert "of the floor" in proc.stdout and "fast: cpu, bf16" in proc.stdout
+    shares = [line.split("|")[1:-1] for line in proc.stdout.split("where the time goes")[1].splitlines() if line.startswith("| ")][1:]
+    assert [(c[0].strip(), c[1].strip()) for c in shares] == [("image encoding", "fp32"), ("5 queries", "fp32"), ("image encoding", "bf16"), ("5 queries", "bf16")]
+    assert all(float(c[-1]) > 0 for c in shares)
 
     empty = run("bench", "--checkpoint", str(tiny_checkpoint), "--images", str(tmp_path / "nothing"))
     assert empty.returncode == 1 and "no .jpg/.png photos" in empty.stderr

@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from threedoi_ros import Predictor
-from threedoi_ros.benchmark import compare, encoder_flops
+from threedoi_ros.benchmark import compare, encoder_flops, time_shares
 from threedoi_ros.runtime import configure, cpu_has_amx_bf16, keep_freed_memory, physical_cores, resolve_precision
 
 
@@ -90,3 +90,22 @@ def test_flop_count_includes_attention(tiny_predictor, photo):
     flops = encoder_flops(tiny_predictor, photo)
     attention_global = 2 * 1 * 2 * 4096 * 4096 * (32 + 32)
     assert flops > attention_global
+
+
+def test_time_shares_split_kernels_from_the_rest():
+    """Attention, matrix products and elementwise work land in their own columns, and together
+    they account for the profiled call."""
+    a, b = torch.randn(512, 512), torch.randn(512, 512)
+    q = torch.randn(1, 2, 256, 32)
+
+    def work():
+        torch.nn.functional.scaled_dot_product_attention(q, q, q)
+        c = a @ b
+        for _ in range(20):
+            c = torch.tanh(c)
+
+    shares = time_shares(work)
+    assert shares.attention > 0 and shares.products > 0 and shares.other > 0
+    assert shares.total == pytest.approx(shares.attention + shares.products + shares.other)
+    only_elementwise = time_shares(lambda: [torch.tanh(a) for _ in range(5)])
+    assert only_elementwise.attention == 0 and only_elementwise.products == 0 and only_elementwise.other > 0

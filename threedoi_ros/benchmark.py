@@ -190,6 +190,50 @@ def bf16_gemm_rate(shapes: Sequence[tuple[int, int, int]] = ((4096, 768, 2304), 
     return total_flop / total_s / 1e9
 
 
+# Where a stage's time goes, by the profiler's name for each kernel (self time, calling thread).
+ATTENTION_KERNELS = frozenset({
+    "aten::_scaled_dot_product_flash_attention_for_cpu",
+    "aten::_scaled_dot_product_flash_attention",
+    "aten::_scaled_dot_product_efficient_attention",
+    "aten::_scaled_dot_product_cudnn_attention",
+})
+PRODUCT_KERNELS = frozenset({
+    "aten::mm", "aten::addmm", "aten::bmm", "aten::baddbmm", "aten::mv", "aten::addmv",
+    "mkldnn::_linear_pointwise", "aten::mkldnn_convolution",
+})
+
+
+@dataclass(frozen=True)
+class TimeShares:
+    """Seconds of one profiled run of a stage: fused attention, other matrix products, the rest."""
+
+    attention: float
+    products: float
+    other: float
+
+    @property
+    def total(self) -> float:
+        return self.attention + self.products + self.other
+
+
+def time_shares(fn: Callable[[], object]) -> TimeShares:
+    """Profile one call of `fn` on the CPU and split its operators' self time into the kernels
+    that do the arithmetic and everything else (norms, activations, copies, Python glue).
+
+    It bounds what trimming the rest could gain: the kernels' share stays whatever else is done.
+    The profiler adds a few microseconds to every operator, so the rest reads slightly high.
+    """
+    from torch.profiler import ProfilerActivity, profile
+
+    with profile(activities=[ProfilerActivity.CPU]) as prof:
+        fn()
+    spent: dict[str, float] = defaultdict(float)
+    for event in prof.key_averages():
+        kind = "attention" if event.key in ATTENTION_KERNELS else "products" if event.key in PRODUCT_KERNELS else "other"
+        spent[kind] += event.self_cpu_time_total / 1e6
+    return TimeShares(attention=spent["attention"], products=spent["products"], other=spent["other"])
+
+
 def peak_memory_of_path(checkpoint: Path, precision: str, image: Path, device: str) -> float:
     """Peak resident MiB of a fresh process that loads one predictor, encodes and answers 15 queries.
 

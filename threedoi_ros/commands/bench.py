@@ -44,6 +44,16 @@ def _photos(folder: Path) -> list[Path]:
     return photos
 
 
+def _time_shares(bm, predictors, rgb):
+    """(stage, path, TimeShares) for the encoding and 5 queries of each predictor."""
+    points = bm.query_points(rgb, 5, seed=5)
+    rows = []
+    for predictor in predictors:
+        rows.append(("image encoding", predictor.precision, bm.time_shares(lambda: predictor.set_image(rgb))))
+        rows.append(("5 queries", predictor.precision, bm.time_shares(lambda: predictor.predict(points))))
+    return rows
+
+
 def run(args: argparse.Namespace) -> int:
     from .. import benchmark as bm
     from ..checkpoint import make_test_checkpoint
@@ -63,6 +73,7 @@ def run(args: argparse.Namespace) -> int:
 
         timed = photos[0]
         t_exact, t_fast = bm.time_paths([exact, fast], timed, args.repeats)
+        shares = _time_shares(bm, [exact, fast], timed) if args.device == "cpu" else None
         agreement = bm.fidelity(exact, fast, photos, args.points)
         flops = bm.encoder_flops(exact, timed)  # the model's arithmetic, not the fast path's folded attention
         rate = bm.bf16_gemm_rate()
@@ -95,6 +106,13 @@ def run(args: argparse.Namespace) -> int:
         ["depth relative error", f"{100 * agreement.depth_relative_error:.2f}%", "<= 2%"],
     ]
     print(bm.format_table(["agreement", "value", "target"], fid_rows))
+
+    if shares is not None:
+        print("\nwhere the time goes (one profiled run per stage; operators' self time on the calling thread):")
+        share_rows = []
+        for stage, path, t in shares:
+            share_rows.append([stage, path, *(f"{v:.3f} ({100 * v / t.total:.0f}%)" for v in (t.attention, t.products, t.other)), f"{t.total:.3f}"])
+        print(bm.format_table(["stage", "path", "fused attention s", "other matrix products s", "everything else s", "total s"], share_rows))
 
     floor = flops / (rate * 1e9)
     print(f"\nbf16 floor: {flops / 1e9:.0f} GFLOP of matrix products per encoding / {rate:.0f} GFLOP/s bf16 GEMM measured now "
