@@ -93,9 +93,10 @@ class MaskDecoder(nn.Module):
 
         The transposed convolutions have kernel = stride = 2, so each output pixel comes from one
         input pixel: each is one matrix product and the channel LayerNorm is a LayerNorm over the
-        last axis. Running that per chunk of tokens keeps the 4x and 16x larger intermediates in
-        cache, and only the one-channel logits are shuffled into place. Same arithmetic as the
-        Sequential, without its slow transposed-convolution kernel.
+        last axis. One prompt at a time: its intermediates stay in cache, and only the one-channel
+        logits are shuffled into place. (Measured on 5 queries: chunks of 512 tokens cost 6 ms
+        more in fp32 and 12 ms more in bf16 in extra calls; all prompts in one go, 6 ms more in
+        fp32.) Same arithmetic as the Sequential, without its slow transposed-convolution kernel.
         """
         up1, norm, act1, up2, act2 = self.output_upscaling
         w1, b1 = _deconv_matrix(up1)
@@ -105,18 +106,12 @@ class MaskDecoder(nn.Module):
         hyper = hyper.to(w1.dtype)
         out = keys.new_empty((n, h * w, 16))  # per token: (a, b, c, d) offsets of its 4x4 pixels
         for i in range(n):
-            for start in range(0, h * w, UPSCALE_CHUNK):
-                x = tokens[i, start:start + UPSCALE_CHUNK]
-                y = torch.addmm(b1, x, w1).view(-1, up1.weight.shape[1])  # rows: (token, a, b)
-                y = act1(F.layer_norm(y, norm.weight.shape, norm.weight, norm.bias, norm.eps))
-                z = act2(torch.addmm(b2, y, w2).view(-1, up2.weight.shape[1]))  # rows: (token, a, b, c, d)
-                out[i, start:start + x.shape[0]] = (z @ hyper[i]).view(x.shape[0], 16)
+            y = torch.addmm(b1, tokens[i], w1).view(-1, up1.weight.shape[1])  # rows: (token, a, b)
+            y = act1(F.layer_norm(y, norm.weight.shape, norm.weight, norm.bias, norm.eps))
+            z = act2(torch.addmm(b2, y, w2).view(-1, up2.weight.shape[1]))  # rows: (token, a, b, c, d)
+            out[i] = (z @ hyper[i]).view(h * w, 16)
         logits = out.view(n, h, w, 2, 2, 2, 2)  # pixel (4y + 2a + c, 4x + 2b + d) is [y, x, a, b, c, d]
         return logits.permute(0, 1, 3, 5, 2, 4, 6).reshape(n, 4 * h, 4 * w)
-
-
-# Tokens per step of the upscaling: its 16x larger last intermediate then stays near 1 MB.
-UPSCALE_CHUNK = 512
 
 
 def _deconv_matrix(conv: nn.ConvTranspose2d) -> tuple[torch.Tensor, torch.Tensor]:
