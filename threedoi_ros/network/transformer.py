@@ -65,7 +65,7 @@ class Attention(nn.Module):
         out = out + self.v_proj.bias.view(self.num_heads, 1, -1)
         return self.out_proj(out.transpose(1, 2).reshape(n, t, -1))
 
-    def image_to_tokens(self, image_q: torch.Tensor, tokens_k: torch.Tensor, tokens_v: torch.Tensor, residual: torch.Tensor) -> torch.Tensor:
+    def image_to_tokens(self, image_q: torch.Tensor, tokens_k: torch.Tensor, tokens_v: torch.Tensor, residual: torch.Tensor, overwrite_residual: bool = False) -> torch.Tensor:
         """`residual + forward(image_q, tokens_k, tokens_v)` for many image tokens (N or 1, L, C)
         over a few tokens (N, T, C), without projecting the L image tokens in or out (every prompt
         gets its own output, so projecting it would cost L per prompt even for shared image tokens).
@@ -74,7 +74,9 @@ class Attention(nn.Module):
         sum_h sum_t a (W_o^h v) + b_o, so both projections fold into the T * heads token side.
         Each head's weights sum to one over the tokens, so b_o / heads added to every token's
         W_o^h v gives b_o; with the scale and b_q . k on the token side too, the L x C output is
-        written once, by one product that also adds the residual.
+        written once, by one product that also adds the residual. With `overwrite_residual` (the
+        caller no longer needs it, and it has the output's shape) the product adds into it in place
+        instead of first copying it.
         """
         n, length = tokens_k.shape[0], image_q.shape[1]
         k = self._heads(self.k_proj(tokens_k))  # (N, heads, T, d)
@@ -92,6 +94,8 @@ class Attention(nn.Module):
         attn = logits.view(n, self.num_heads, t, length).softmax(dim=-2).view(n, -1, length)  # (N, heads*T, L)
         w_out = self.out_proj.weight.view(self.out_proj.weight.shape[0], self.num_heads, -1)  # (C, heads, d)
         v_out = torch.einsum("nhtd,chd->nhtc", v, w_out).flatten(1, 2) + self.out_proj.bias / self.num_heads  # (N, heads*T, C)
+        if overwrite_residual:
+            return residual.baddbmm_(attn.transpose(1, 2), v_out)
         return torch.baddbmm(residual, attn.transpose(1, 2), v_out)
 
 
@@ -118,7 +122,9 @@ class TwoWayAttentionBlock(nn.Module):
         self.cross_attn_image_to_token = Attention(embedding_dim, num_heads, downsample_rate)
         self.skip_first_layer_pe = skip_first_layer_pe
 
-    def forward(self, queries: torch.Tensor, keys: torch.Tensor, query_pe: torch.Tensor, key_pe: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def forward(self, queries: torch.Tensor, keys: torch.Tensor, query_pe: torch.Tensor, key_pe: torch.Tensor, keys_owned: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
+        """`keys_owned`: the caller made `keys` (per prompt) for this layer alone, so the layer may
+        overwrite it."""
         if self.skip_first_layer_pe:
             # The first layer replaces the tokens by their self-attention (no residual), as SAM does.
             queries = self.self_attn(queries, queries, queries)
@@ -132,7 +138,7 @@ class TwoWayAttentionBlock(nn.Module):
         queries = self.norm3(queries + self.mlp(queries))
 
         q = queries + query_pe
-        keys = self.norm4(self.cross_attn_image_to_token.image_to_tokens(k, q, queries, residual=keys))
+        keys = self.norm4(self.cross_attn_image_to_token.image_to_tokens(k, q, queries, residual=keys, overwrite_residual=keys_owned))
         return queries, keys
 
 
@@ -156,8 +162,8 @@ class TwoWayTransformer(nn.Module):
         keys = image_embedding.flatten(2).transpose(1, 2).contiguous()
         key_pe = image_pe.flatten(2).transpose(1, 2).contiguous()
         queries = point_embedding
-        for layer in self.layers:
-            queries, keys = layer(queries, keys, point_embedding, key_pe)
+        for i, layer in enumerate(self.layers):  # after the first layer the image tokens are the previous layer's output
+            queries, keys = layer(queries, keys, point_embedding, key_pe, keys_owned=i > 0)
         keys = keys.expand(queries.shape[0], -1, -1)
         attn_out = _tokens_to_image(self.final_attn_token_to_image, queries + point_embedding, keys + key_pe, keys)
         return self.norm_final_attn(queries + attn_out), keys
