@@ -42,18 +42,21 @@ def low_res_to_model_frame(maps: torch.Tensor, size: tuple[int, int]) -> torch.T
     maps = maps[:, :LOW_RES_ROWS_USED].float()
     if tuple(size) == (MODEL_HEIGHT, MODEL_WIDTH):
         scale = MODEL_WIDTH // LOW_RES
-        up = F.interpolate(maps[:, None], size=(LOW_RES_ROWS_USED * scale, MODEL_WIDTH), mode="bilinear", align_corners=False)
-        return up[:, 0, :MODEL_HEIGHT]
+        up = F.interpolate(maps[None], size=(LOW_RES_ROWS_USED * scale, MODEL_WIDTH), mode="bilinear", align_corners=False)
+        return up[0, :, :MODEL_HEIGHT]
     rows, cols = _frame_operators(tuple(size), str(maps.device))
     return rows @ maps @ cols.T
 
 
 def resize_maps(maps: np.ndarray, size: tuple[int, int]) -> np.ndarray:
-    """(N, h, w) float maps -> (N, *size) with the same bilinear (half-pixel) rule; identity if equal."""
+    """(N, h, w) float maps -> (N, *size) with the same bilinear (half-pixel) rule; identity if equal.
+
+    The maps are resized as the channels of one image: the same arithmetic per pixel, and faster
+    than N one-channel images."""
     if maps.shape[-2:] == tuple(size):
         return maps
-    t = torch.from_numpy(np.ascontiguousarray(maps, dtype=np.float32))[:, None]
-    return F.interpolate(t, size=tuple(size), mode="bilinear", align_corners=False)[:, 0].numpy()
+    t = torch.from_numpy(np.ascontiguousarray(maps, dtype=np.float32))[None]
+    return F.interpolate(t, size=tuple(size), mode="bilinear", align_corners=False)[0].numpy()
 
 
 def box_from_mask(mask: np.ndarray) -> np.ndarray:
