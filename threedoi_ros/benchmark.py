@@ -3,14 +3,16 @@ close the fast path comes to what the hardware allows. `threedoi bench` prints t
 
 from __future__ import annotations
 
+import contextlib
 import json
+import os
 import platform
 import statistics
 import subprocess
 import sys
 import time
 from collections import defaultdict
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -203,6 +205,21 @@ PRODUCT_KERNELS = frozenset({
 })
 
 
+@contextlib.contextmanager
+def _stderr_silenced() -> Iterator[None]:
+    """File descriptor 2 to /dev/null: the profiler's C++ side prints a line to it at every start
+    and stop, in the middle of the bench's table."""
+    sys.stderr.flush()
+    saved = os.dup(2)
+    try:
+        with open(os.devnull, "wb") as null:
+            os.dup2(null.fileno(), 2)
+        yield
+    finally:
+        os.dup2(saved, 2)
+        os.close(saved)
+
+
 @dataclass(frozen=True)
 class TimeShares:
     """Seconds of one profiled run of a stage: fused attention, other matrix products, the rest."""
@@ -225,7 +242,7 @@ def time_shares(fn: Callable[[], object]) -> TimeShares:
     """
     from torch.profiler import ProfilerActivity, profile
 
-    with profile(activities=[ProfilerActivity.CPU]) as prof:
+    with _stderr_silenced(), profile(activities=[ProfilerActivity.CPU]) as prof:
         fn()
     spent: dict[str, float] = defaultdict(float)
     for event in prof.key_averages():
