@@ -7,6 +7,8 @@
    frames it answered and dropped.
 
 Needs the colcon install sourced (source install/setup.bash) or run from scripts/, which finds it.
+The node and the probe inherit the environment, so a Fast DDS profile exported beforehand
+(FASTDDS_DEFAULT_PROFILES_FILE=config/fastdds_v3.xml) applies to both; the table says which.
 Usage: .venv/bin/python scripts/measure_node.py [--checkpoint PATH] [--frames 20] [--seconds 60]
 """
 
@@ -147,7 +149,8 @@ def main() -> int:
     with tempfile.TemporaryDirectory() as tmp:
         checkpoint = Path(args.checkpoint) if args.checkpoint else make_test_checkpoint(Path(tmp) / "synthetic_vit_b.pth")
         rows = [run_precision(checkpoint, p, args.frames, args.seconds, rgb) for p in precisions]
-    print(f"machine: {cpu_model()}, {os.cpu_count()} cores; image 1280x720 rgb8, 5 tracked queries, reliable QoS, one DDS domain on one host")
+    profile = os.environ.get("FASTDDS_DEFAULT_PROFILES_FILE") or os.environ.get("FASTRTPS_DEFAULT_PROFILES_FILE") or "none (Fast DDS defaults)"
+    print(f"machine: {cpu_model()}, {os.cpu_count()} cores; image 1280x720 rgb8, 5 tracked queries, reliable QoS, one DDS domain on one host; Fast DDS profile: {profile}")
     print(format_table(
         ["precision", f"latency p50 s ({args.frames} frames)", "p95 s", "max s", f"30 Hz for {args.seconds:.0f} s: sent", "answered", "dropped", "node CPU %", "RSS MiB start / peak / end"],
         [[r["precision"], f"{r['p50']:.3f}", f"{r['p95']:.3f}", f"{r['max']:.3f}", str(r["sent"]), str(r["answered"]), str(r["dropped"]), f"{r['cpu']:.0f}",
