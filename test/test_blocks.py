@@ -163,6 +163,10 @@ def test_resize_maps_identity_and_shape():
     maps = np.random.default_rng(2).normal(size=(3, 768, 1024)).astype(np.float32)
     assert resize_maps(maps, (768, 1024)) is maps
     assert resize_maps(maps, (720, 1280)).shape == (3, 720, 1280)
+    # strided, reversed and float64 inputs give what their contiguous float32 copy gives
+    padded = np.random.default_rng(3).normal(size=(3, 772, 1024)).astype(np.float32)
+    for other in (padded[:, :768], maps[:, ::-1], maps.astype(np.float64)):
+        np.testing.assert_array_equal(resize_maps(other, (720, 1280)), resize_maps(np.ascontiguousarray(other, dtype=np.float32), (720, 1280)))
 
 
 def test_preprocess_matches_reference(photos):

@@ -52,10 +52,14 @@ def resize_maps(maps: np.ndarray, size: tuple[int, int]) -> np.ndarray:
     """(N, h, w) float maps -> (N, *size) with the same bilinear (half-pixel) rule; identity if equal.
 
     The maps are resized as the channels of one image: the same arithmetic per pixel, and faster
-    than N one-channel images."""
+    than N one-channel images. A strided float32 array (the model frame is a crop) is read in
+    place rather than copied first."""
     if maps.shape[-2:] == tuple(size):
         return maps
-    t = torch.from_numpy(np.ascontiguousarray(maps, dtype=np.float32))[None]
+    maps = np.asarray(maps, dtype=np.float32)
+    if min(maps.strides) < 0:  # torch cannot view reversed axes
+        maps = np.ascontiguousarray(maps)
+    t = torch.from_numpy(maps)[None]
     return F.interpolate(t, size=tuple(size), mode="bilinear", align_corners=False)[0].numpy()
 
 
