@@ -251,6 +251,16 @@ def time_shares(fn: Callable[[], object]) -> TimeShares:
     return TimeShares(attention=spent["attention"], products=spent["products"], other=spent["other"])
 
 
+def stage_time_shares(predictors: Sequence[Predictor], rgb: np.ndarray) -> list[tuple[str, str, TimeShares]]:
+    """(stage, precision, shares) for the encoding and 5 queries of each predictor, in turn."""
+    points = query_points(rgb, 5, seed=5)
+    rows = []
+    for predictor in predictors:
+        rows.append(("image encoding", predictor.precision, time_shares(lambda p=predictor: p.set_image(rgb))))
+        rows.append(("5 queries", predictor.precision, time_shares(lambda p=predictor: p.predict(points))))
+    return rows
+
+
 def peak_memory_of_path(checkpoint: Path, precision: str, image: Path, device: str) -> float:
     """Peak resident MiB of a fresh process that loads one predictor, encodes and answers 15 queries.
 

@@ -44,16 +44,6 @@ def _photos(folder: Path) -> list[Path]:
     return photos
 
 
-def _time_shares(bm, predictors, rgb):
-    """(stage, path, TimeShares) for the encoding and 5 queries of each predictor."""
-    points = bm.query_points(rgb, 5, seed=5)
-    rows = []
-    for predictor in predictors:
-        rows.append(("image encoding", predictor.precision, bm.time_shares(lambda: predictor.set_image(rgb))))
-        rows.append(("5 queries", predictor.precision, bm.time_shares(lambda: predictor.predict(points))))
-    return rows
-
-
 def run(args: argparse.Namespace) -> int:
     from .. import benchmark as bm
     from ..checkpoint import make_test_checkpoint
@@ -73,7 +63,7 @@ def run(args: argparse.Namespace) -> int:
 
         timed = photos[0]
         t_exact, t_fast = bm.time_paths([exact, fast], timed, args.repeats)
-        shares = _time_shares(bm, [exact, fast], timed) if args.device == "cpu" else None
+        shares = bm.stage_time_shares([exact, fast], timed) if args.device == "cpu" else None
         agreement = bm.fidelity(exact, fast, photos, args.points)
         flops = bm.encoder_flops(exact, timed)  # the model's arithmetic, not the fast path's folded attention
         rate = bm.bf16_gemm_rate()
