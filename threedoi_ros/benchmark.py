@@ -70,10 +70,6 @@ def seconds(fn: Callable[[], object]) -> float:
     return time.perf_counter() - start
 
 
-def median_seconds(fn: Callable[[], object], repeats: int) -> float:
-    return statistics.median(seconds(fn) for _ in range(repeats))
-
-
 @dataclass(frozen=True)
 class PathTimes:
     """Median seconds of one path on one photo."""
@@ -179,15 +175,18 @@ def encoder_flops(predictor: Predictor, rgb: np.ndarray) -> float:
     return float(counter.get_total_flops())
 
 
-def bf16_gemm_rate(shapes: Sequence[tuple[int, int, int]] = ((4096, 768, 2304), (4096, 768, 768), (4096, 768, 3072), (4096, 3072, 768)), repeats: int = 5) -> float:
-    """GFLOP/s of bf16 matrix products of the encoder's (tokens, in, out) shapes, measured now."""
+def bf16_gemm_rate(shapes: Sequence[tuple[int, int, int]] = ((4096, 768, 2304), (4096, 768, 768), (4096, 768, 3072), (4096, 3072, 768)), repeats: int = 10) -> float:
+    """GFLOP/s of bf16 matrix products of the encoder's (tokens, in, out) shapes, measured now.
+
+    The fastest of the repeats: a floor is what the hardware reaches, and on a shared VM the
+    median moved by a third between runs."""
     total_flop, total_s = 0.0, 0.0
     with torch.inference_mode():
         for m, k, n in shapes:
             a = torch.randn(m, k).bfloat16()
             w = torch.randn(n, k).bfloat16()
             torch.nn.functional.linear(a, w)
-            total_s += median_seconds(lambda: torch.nn.functional.linear(a, w), repeats)
+            total_s += min(seconds(lambda: torch.nn.functional.linear(a, w)) for _ in range(repeats))
             total_flop += 2.0 * m * k * n
     return total_flop / total_s / 1e9
 
