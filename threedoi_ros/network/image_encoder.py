@@ -6,6 +6,8 @@ Module and parameter names follow the released checkpoint (`image_encoder.*`).
 
 from __future__ import annotations
 
+import functools
+
 import torch
 from torch import nn
 from torch.nn import functional as F
@@ -93,10 +95,15 @@ def masked_attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, rel_h: t
     return out
 
 
+@functools.lru_cache(maxsize=8)
 def position_code(h: int, w: int, dtype: torch.dtype, device: torch.device) -> torch.Tensor:
-    """(h * w, h + w): for each token of an h x w grid, the one-hot codes of its row and column."""
-    token = torch.arange(h * w, device=device)
-    return torch.cat([F.one_hot(token // w, h), F.one_hot(token % w, w)], dim=-1).to(dtype)
+    """(h * w, h + w): for each token of an h x w grid, the one-hot codes of its row and column.
+
+    Built once per grid and dtype (2.7 ms for the 64 x 64 grid, 4 times per encoding otherwise);
+    callers only read it. Made outside inference mode, so a later call with autograd can use it."""
+    with torch.inference_mode(False):
+        token = torch.arange(h * w, device=device)
+        return torch.cat([F.one_hot(token // w, h), F.one_hot(token % w, w)], dim=-1).to(dtype)
 
 
 def folded_attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, rel_h: torch.Tensor, rel_w: torch.Tensor) -> torch.Tensor:
