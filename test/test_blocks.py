@@ -71,6 +71,22 @@ def test_window_partition_pads_with_zeros_and_round_trips():
     assert torch.equal(window_unpartition(windows, 14, padded, (64, 64)), x)
 
 
+@pytest.mark.parametrize("batch, h, w, window", [(2, 28, 28, 14), (1, 30, 17, 7), (3, 5, 9, 4), (1, 13, 13, 14)])
+def test_window_partition_matches_padding_then_permuting(batch, h, w, window):
+    """Against the plain recipe (pad the grid with the fill, cut it into windows), for grids that
+    divide evenly, leave a partial last window, or fit in a single one."""
+    x, fill = torch.randn(batch, h, w, 5), torch.randn(5)
+    hp, wp = -(-h // window) * window, -(-w // window) * window
+    grid = fill.expand(batch, hp, wp, 5).clone()
+    grid[:, :h, :w] = x
+    expected = grid.view(batch, hp // window, window, wp // window, window, 5).permute(0, 1, 3, 2, 4, 5).reshape(-1, window, window, 5)
+    windows, padded = window_partition(x, window, fill=fill)
+    assert padded == (hp, wp)
+    assert torch.equal(windows, expected)
+    back = window_unpartition(windows, window, padded, (h, w))
+    assert back.is_contiguous() and torch.equal(back, x)
+
+
 @pytest.mark.parametrize(
     "params,center,expected",
     [

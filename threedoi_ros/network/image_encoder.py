@@ -116,10 +116,18 @@ def folded_attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, rel_h: t
     """
     h, w = rel_h.shape[-1], rel_w.shape[-1]
     dim = q.shape[-1]
-    code = position_code(h, w, q.dtype, q.device)
-    q_folded = torch.cat([q * dim**-0.5, rel_h, rel_w], dim=-1)
-    k_folded = torch.cat([k, code.expand(*k.shape[:-1], h + w)], dim=-1)
-    v_padded = F.pad(v, (0, h + w))
+    shape = (*q.shape[:-1], dim + h + w)
+    # Each part written once into place (concatenating and padding cost 9 against 6 ms a block).
+    q_folded = q.new_empty(shape)
+    q_folded[..., :dim] = q
+    q_folded[..., :dim] *= dim**-0.5
+    q_folded[..., dim : dim + h] = rel_h
+    q_folded[..., dim + h :] = rel_w
+    k_folded = k.new_empty(shape)
+    k_folded[..., :dim] = k
+    k_folded[..., dim:] = position_code(h, w, q.dtype, q.device)
+    v_padded = v.new_zeros(shape)
+    v_padded[..., :dim] = v
     return F.scaled_dot_product_attention(q_folded, k_folded, v_padded, scale=1.0)[..., :dim]
 
 
@@ -159,32 +167,70 @@ class Attention(nn.Module):
         return out.transpose(1, 2).reshape(batch, gh, gw, -1)
 
 
+def _pieces(size: int, window: int) -> list[tuple[slice, slice, int]]:
+    """Along one axis: (grid slice, window-index slice, rows per window) for the run of whole
+    windows and for the last, partly padded window."""
+    whole, rest = divmod(size, window)
+    pieces = []
+    if whole:
+        pieces.append((slice(0, whole * window), slice(0, whole), window))
+    if rest:
+        pieces.append((slice(whole * window, size), slice(whole, whole + 1), rest))
+    return pieces
+
+
+def _window_grid(windows: torch.Tensor, batch: int, blocks: tuple[int, int], window: int) -> torch.Tensor:
+    """(B * n_windows, window, window, C) as a (B, rows of windows, window, cols of windows,
+    window, C) view: the padded grid, indexable piece by piece without copying."""
+    return windows.view(batch, blocks[0], blocks[1], window, window, -1).permute(0, 1, 3, 2, 4, 5)
+
+
+def _matching_pieces(x: torch.Tensor, grid: torch.Tensor, size: tuple[int, int], window: int) -> list[tuple[torch.Tensor, torch.Tensor]]:
+    """Views of the same tokens, as (B, H, W, C) pieces of `x` and as pieces of the window grid,
+    in matching shapes."""
+    batch, channels = x.shape[0], x.shape[-1]
+    pairs = []
+    for rows, row_blocks, row_len in _pieces(size[0], window):
+        for cols, col_blocks, col_len in _pieces(size[1], window):
+            shape = (batch, row_blocks.stop - row_blocks.start, row_len, col_blocks.stop - col_blocks.start, col_len, channels)
+            pairs.append((x[:, rows, cols].view(shape), grid[:, row_blocks, :row_len, col_blocks, :col_len]))
+    return pairs
+
+
 def window_partition(x: torch.Tensor, window: int, fill: torch.Tensor | None = None) -> tuple[torch.Tensor, tuple[int, int]]:
     """Split (B, H, W, C) into (B * n_windows, window, window, C), padding H and W up to a
     multiple of `window` with zeros or the per-channel `fill`. The padded tokens are attended
-    to, exactly as in the released model."""
+    to, exactly as in the released model.
+
+    Each token is written once, straight into its window (padding the grid first and then
+    permuting it cost three passes: 2.6 against 1.0 ms per bf16 block of 2304 channels).
+    """
     batch, h, w, c = x.shape
-    hp, wp = -(-h // window) * window, -(-w // window) * window
-    if (hp, wp) != (h, w):
-        padded = x.new_zeros((batch, hp, wp, c)) if fill is None else fill.to(x.dtype).expand(batch, hp, wp, c).clone()
-        padded[:, :h, :w] = x
-        x = padded
-    x = x.view(batch, hp // window, window, wp // window, window, c)
-    return x.permute(0, 1, 3, 2, 4, 5).reshape(-1, window, window, c), (hp, wp)
+    blocks = (-(-h // window), -(-w // window))
+    windows = x.new_empty((batch * blocks[0] * blocks[1], window, window, c))
+    grid = _window_grid(windows, batch, blocks, window)
+    for tokens, in_windows in _matching_pieces(x, grid, (h, w), window):
+        in_windows.copy_(tokens)
+    pad = torch.zeros((), dtype=x.dtype, device=x.device) if fill is None else fill.to(x.dtype)
+    if h % window:
+        grid[:, -1, h % window :] = pad
+    if w % window:
+        grid[:, :, :, -1, w % window :] = pad
+    return windows, (blocks[0] * window, blocks[1] * window)
 
 
 def window_unpartition(windows: torch.Tensor, window: int, padded: tuple[int, int], size: tuple[int, int]) -> torch.Tensor:
-    """Inverse of `window_partition`, dropping the padding.
-
-    Returned contiguous: a strided slice here made the next linear layer broadcast its weight
-    over 64 rows and run as a batched product (0.2 s per image).
-    """
-    hp, wp = padded
+    """Inverse of `window_partition`, dropping the padding: returned contiguous, each token
+    copied once (a strided result made the next linear layer broadcast its weight over 64 rows
+    and run as a batched product, 0.2 s per image)."""
     h, w = size
-    batch = windows.shape[0] // ((hp // window) * (wp // window))
-    x = windows.view(batch, hp // window, wp // window, window, window, -1)
-    x = x.permute(0, 1, 3, 2, 4, 5).reshape(batch, hp, wp, -1)
-    return x[:, :h, :w, :].contiguous()
+    blocks = (padded[0] // window, padded[1] // window)
+    batch = windows.shape[0] // (blocks[0] * blocks[1])
+    grid = _window_grid(windows, batch, blocks, window)
+    x = windows.new_empty((batch, h, w, windows.shape[-1]))
+    for tokens, in_windows in _matching_pieces(x, grid, size, window):
+        tokens.copy_(in_windows)
+    return x
 
 
 class Block(nn.Module):
