@@ -24,12 +24,15 @@ def photo(photos):
 
 @pytest.mark.parametrize("precision", ["bf16", "fp16"])
 def test_low_precision_encoder_agrees_with_fp32(tiny_checkpoint, tiny_predictor, photo, precision):
-    """fp16 on the CPU exercises exactly the code CUDA runs (weights cast once, fp32 residual)."""
+    """fp16 on the CPU exercises exactly the code CUDA runs (weights cast once; the residual
+    stream in bf16 with bf16, float32 with fp16, whose range it could overflow)."""
     fast = Predictor.from_checkpoint(tiny_checkpoint, precision=precision)
     assert fast.precision == precision and "fast path" in fast.describe()
     encoder = fast.net.image_encoder
     assert encoder.blocks[0].attn.qkv.weight.dtype == encoder.neck[0].weight.dtype == fast.runtime.dtype
-    assert encoder.blocks[0].norm1.weight.dtype == torch.float32 and encoder.pos_embed.dtype == torch.float32
+    residual = torch.bfloat16 if precision == "bf16" else torch.float32
+    assert encoder.pos_embed.dtype == residual and {b.norm2.weight.dtype for b in encoder.blocks} == {residual}
+    assert encoder.blocks[0].attn.rel_pos_h.dtype == encoder.neck[1].weight.dtype == torch.float32
     mask, affordance = fast.net.mask_decoder, fast.net.affordance_decoder
     assert mask.transformer.layers[0].self_attn.q_proj.weight.dtype == torch.float32  # the heads' tokens stay exact
     assert mask.output_upscaling[0].weight.dtype == fast.runtime.dtype  # the mask's upscaling is fast

@@ -48,10 +48,10 @@ class Predictor:
         self.runtime = runtime
         self.net = net.to(self.device).eval().requires_grad_(False)
         if self.runtime.dtype != torch.float32:
-            # The fast path: the encoder's matrix products, the whole affordance decoder and the
-            # mask decoder's upscaling to the mask in the low precision. The mask decoder's
-            # transformer stays float32 (the class and axis heads read its tokens), and so does
-            # the depth decoder.
+            # The fast path: the encoder's matrix products (and in bf16 its residual stream), the
+            # whole affordance decoder and the mask decoder's upscaling to the mask in the low
+            # precision. The mask decoder's transformer stays float32 (the class and axis heads
+            # read its tokens), and so does the depth decoder.
             set_compute_dtype(self.net.image_encoder, self.runtime.dtype)
             self.net.affordance_decoder.to(self.runtime.dtype)
             self.net.mask_decoder.output_upscaling.to(self.runtime.dtype)

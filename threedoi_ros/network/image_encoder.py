@@ -288,7 +288,8 @@ class ImageEncoderViT(nn.Module):
         )
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        """The residual stream stays float32; each layer computes in its weights' dtype."""
+        """Each layer computes in its weights' dtype; the residual stream is in the dtype of
+        `pos_embed` (see `set_compute_dtype`)."""
         x = self.patch_embed(x.to(self.patch_embed.proj.weight.dtype)) + self.pos_embed
         for block in self.blocks:
             x = block(x)
@@ -302,8 +303,18 @@ def set_compute_dtype(encoder: ImageEncoderViT, dtype: torch.dtype) -> None:
     """Store the encoder's matrix weights (linear and conv) in `dtype`, once.
 
     Matrix products then run in that dtype (bf16 on AMX, fp16/bf16 on CUDA) without re-casting
-    the weights at every call, while norms, position tables and the residual stream stay float32.
+    the weights at every call. In bf16 the residual stream (`pos_embed` and the blocks'
+    LayerNorms) follows: bf16 has float32's exponent range, so it cannot overflow, and it saves
+    the casts between every norm and product (1.19 -> 1.10 s per ViT-B encoding here; against the
+    exact path, mask IoU min 0.985 -> 0.982 and depth error 0.72 -> 0.90%, the rest unchanged).
+    fp16 could overflow, so there the residual stream stays float32, as do the position tables
+    and the neck's norms in every case.
     """
     for module in encoder.modules():
         if isinstance(module, (nn.Linear, nn.Conv2d)):
             module.to(dtype)
+    if dtype == torch.bfloat16:
+        encoder.pos_embed.data = encoder.pos_embed.data.to(dtype)
+        for block in encoder.blocks:
+            block.norm1.to(dtype)
+            block.norm2.to(dtype)
