@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -107,8 +108,15 @@ def test_time_shares_split_kernels_from_the_rest():
         for _ in range(20):
             c = torch.tanh(c)
 
-    shares = time_shares(work)
+    wall = []
+
+    def timed_work():
+        start = time.perf_counter()
+        work()
+        wall.append(time.perf_counter() - start)
+
+    shares = time_shares(timed_work)
     assert shares.attention > 0 and shares.products > 0 and shares.other > 0
-    assert shares.total == pytest.approx(shares.attention + shares.products + shares.other)
+    assert shares.total <= wall[0]  # self times on the calling thread: nothing counted twice
     only_elementwise = time_shares(lambda: [torch.tanh(a) for _ in range(5)])
     assert only_elementwise.attention == 0 and only_elementwise.products == 0 and only_elementwise.other > 0
