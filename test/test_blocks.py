@@ -223,6 +223,8 @@ def test_attention_reformulations_equal_plain_attention():
     image_v = torch.randn(3, 4096, 256, dtype=torch.float64)
     with torch.no_grad():
         torch.testing.assert_close(attn.tokens_to_image(tokens, image_k, image_v), attn(tokens, image_k, image_v), rtol=1e-10, atol=1e-10)
+        one = slice(0, 1)  # a single prompt takes the plain matrix product
+        torch.testing.assert_close(attn.tokens_to_image(tokens[one], image_k[one], image_v[one]), attn(tokens[one], image_k[one], image_v[one]), rtol=1e-10, atol=1e-10)
         torch.testing.assert_close(attn.image_to_tokens(image_k, tokens, tokens, residual=image_v), image_v + attn(image_k, tokens, tokens), rtol=1e-10, atol=1e-10)
         shared = image_k[:1]  # image tokens shared by every prompt, before the first layer
         one_by_one = torch.cat([attn(tokens[i : i + 1], shared, image_v[:1]) for i in range(3)])

@@ -12,6 +12,7 @@ import torch
 
 from threedoi_ros import Predictor
 from threedoi_ros.benchmark import compare, encoder_flops, time_shares
+from threedoi_ros.network.transformer import Attention
 from threedoi_ros.runtime import configure, cpu_has_amx_bf16, keep_freed_memory, physical_cores, resolve_precision
 
 
@@ -39,6 +40,11 @@ def test_low_precision_encoder_agrees_with_fp32(tiny_checkpoint, tiny_predictor,
     assert mask.output_upscaling[0].weight.dtype == fast.runtime.dtype  # the mask's upscaling is fast
     assert {p.dtype for p in affordance.parameters()} == {fast.runtime.dtype}  # no head reads the affordance tokens
     assert fast.net.depth_decoder.output_upscaling[0].weight.dtype == torch.float32
+    layer = mask.transformer.layers[1]
+    assert layer.cross_attn_token_to_image.reduced_precision and layer.cross_attn_image_to_token.reduced_precision
+    assert mask.transformer.final_attn_token_to_image.reduced_precision
+    assert not layer.self_attn.reduced_precision  # the tokens' own attention stays exact
+    assert not any(getattr(m, "reduced_precision", False) for d in (tiny_predictor.net, fast.net.depth_decoder) for m in d.modules())
 
     points = np.array([[100.0, 100.0], [960.0, 540.0], [1500.0, 900.0], [40.0, 1000.0]])
     exact_results = tiny_predictor.predict_image(photo, points)
@@ -120,3 +126,27 @@ def test_time_shares_split_kernels_from_the_rest():
     assert shares.total <= wall[0]  # self times on the calling thread: nothing counted twice
     only_elementwise = time_shares(lambda: [torch.tanh(a) for _ in range(5)])
     assert only_elementwise.attention == 0 and only_elementwise.products == 0 and only_elementwise.other > 0
+
+
+def test_cross_attention_in_reduced_precision_rounds_only_inside_its_call():
+    """The products of a flagged attention read rounded inputs (on this AMX machine: bf16), so
+    its output moves by about bf16's resolution and no more; the process-wide switch is back to
+    what it was afterwards, also when the call fails."""
+    torch.manual_seed(0)
+    attn = Attention(256, 8, downsample_rate=2).requires_grad_(False)
+    tokens, image = torch.randn(3, 7, 256), torch.randn(3, 4096, 256)
+    exact = attn.tokens_to_image(tokens, image, image)
+    exact_update = attn.image_to_tokens(image, tokens, tokens, residual=image)
+    attn.reduced_precision = True
+    before = torch.backends.mkldnn.matmul.fp32_precision
+    rounded = attn.tokens_to_image(tokens, image, image)
+    rounded_update = attn.image_to_tokens(image, tokens, tokens, residual=image)
+    assert torch.backends.mkldnn.matmul.fp32_precision == before
+    assert rounded.dtype == rounded_update.dtype == torch.float32
+    error = float((rounded - exact).abs().max() / exact.abs().max())
+    assert error < 2e-2 and float((rounded_update - exact_update).abs().max() / exact_update.abs().max()) < 2e-2
+    if cpu_has_amx_bf16():
+        assert error > 1e-5  # float32 products agree to ~1e-7: these really read bf16
+    with pytest.raises(RuntimeError):
+        attn.tokens_to_image(tokens, image[:, :, :100], image)
+    assert torch.backends.mkldnn.matmul.fp32_precision == before

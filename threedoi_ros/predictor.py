@@ -51,11 +51,13 @@ class Predictor:
             # The fast path: the encoder's matrix products (and in bf16 its residual stream), the
             # whole affordance decoder and the mask decoder's upscaling to the mask in the low
             # precision. The mask decoder's transformer stays float32 (the class and axis heads
-            # read its tokens), and so does the depth decoder.
+            # read its tokens), its cross-attentions' products reading rounded inputs; the depth
+            # decoder stays exact.
             set_compute_dtype(self.net.image_encoder, self.runtime.dtype)
             self.net.affordance_decoder.to(self.runtime.dtype)
             self.net.mask_decoder.output_upscaling.to(self.runtime.dtype)
             self.net.mask_decoder.output_hypernetworks_mlps[0].to(self.runtime.dtype)
+            self.net.mask_decoder.transformer.reduce_cross_attention_precision()
         self.checkpoint_sha256 = checkpoint_sha256
         self._context: ImageContext | None = None
         self._depth: np.ndarray | None = None

@@ -2,12 +2,51 @@
 
 from __future__ import annotations
 
+import functools
 import math
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 
 import torch
 from torch import nn
 
 from .layers import MLPBlock
+
+
+@contextmanager
+def reduced_precision_products(device: torch.device) -> Iterator[None]:
+    """float32 matrix products that read their inputs rounded to bf16 (CPU: oneDNN on AMX) or tf32
+    (CUDA) and accumulate and return float32. Torch's switch is process-wide, so it is set only
+    for the duration of the block and restored even if the block raises."""
+    backend = torch.backends.cuda.matmul if device.type == "cuda" else torch.backends.mkldnn.matmul
+    previous = backend.fp32_precision
+    backend.fp32_precision = "tf32" if device.type == "cuda" else "bf16"
+    try:
+        yield
+    finally:
+        backend.fp32_precision = previous
+
+
+def _times_transposed(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """a @ b^T for batches (N, M, C) and (N, L, C). A batch of one goes through the plain matrix
+    product: torch's batched one first copies a transposed operand when there is one batch in
+    bf16-input mode (2.4 ms of a 1-query predict's 3 ms per call), and is slower in float32 too."""
+    if a.shape[0] == 1:
+        return (a[0] @ b[0].T).unsqueeze(0)
+    return a @ b.transpose(1, 2)
+
+
+def _in_chosen_precision(method: Callable[..., torch.Tensor]) -> Callable[..., torch.Tensor]:
+    """Run an `Attention` method under `reduced_precision_products` when the module asks for it."""
+
+    @functools.wraps(method)
+    def run(self: Attention, *args: object, **kwargs: object) -> torch.Tensor:
+        if not self.reduced_precision:
+            return method(self, *args, **kwargs)
+        with reduced_precision_products(self.q_proj.weight.device):
+            return method(self, *args, **kwargs)
+
+    return run
 
 
 class Attention(nn.Module):
@@ -16,6 +55,9 @@ class Attention(nn.Module):
     def __init__(self, embedding_dim: int, num_heads: int, downsample_rate: int = 1) -> None:
         super().__init__()
         self.num_heads = num_heads
+        # Set by the fast path on cross-attentions whose weights stay float32 (`TwoWayTransformer.
+        # reduce_cross_attention_precision`); every call then runs under `reduced_precision_products`.
+        self.reduced_precision = False
         internal_dim = embedding_dim // downsample_rate
         self.q_proj = nn.Linear(embedding_dim, internal_dim)
         self.k_proj = nn.Linear(embedding_dim, internal_dim)
@@ -30,6 +72,7 @@ class Attention(nn.Module):
         """(heads, head_dim, embedding_dim) view of a projection's weight."""
         return linear.weight.view(self.num_heads, -1, linear.weight.shape[1])
 
+    @_in_chosen_precision
     def forward(self, q: torch.Tensor, k: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
         """Plain attention. Image tokens shared by every prompt (batch 1) are projected once, and
         the prompts' queries are stacked as rows against them: broadcasting the batch instead
@@ -47,6 +90,7 @@ class Attention(nn.Module):
             out = out.view(heads, batch, n, dim).transpose(0, 1)
         return self.out_proj(out.transpose(1, 2).reshape(batch, n, heads * dim))
 
+    @_in_chosen_precision
     def tokens_to_image(self, tokens: torch.Tensor, image_k: torch.Tensor, image_v: torch.Tensor) -> torch.Tensor:
         """`forward(tokens, image_k, image_v)` for a few tokens (N, T, C) over many image tokens
         (N, L, C), without projecting the L image tokens.
@@ -59,12 +103,13 @@ class Attention(nn.Module):
         n, t, _ = tokens.shape
         q = self._heads(self.q_proj(tokens))  # (N, heads, T, d)
         q_in = torch.einsum("nhtd,hdc->nhtc", q / math.sqrt(q.shape[-1]), self._head_weights(self.k_proj)).flatten(1, 2)
-        attn = (q_in @ image_k.transpose(1, 2)).softmax(dim=-1)  # (N, heads*T, L)
+        attn = _times_transposed(q_in, image_k).softmax(dim=-1)  # (N, heads*T, L)
         mixed = (attn @ image_v).view(n, self.num_heads, t, -1)  # (N, heads, T, C)
         out = torch.einsum("nhtc,hdc->nhtd", mixed, self._head_weights(self.v_proj))
         out = out + self.v_proj.bias.view(self.num_heads, 1, -1)
         return self.out_proj(out.transpose(1, 2).reshape(n, t, -1))
 
+    @_in_chosen_precision
     def image_to_tokens(self, image_q: torch.Tensor, tokens_k: torch.Tensor, tokens_v: torch.Tensor, residual: torch.Tensor, overwrite_residual: bool = False) -> torch.Tensor:
         """`residual + forward(image_q, tokens_k, tokens_v)` for many image tokens (N or 1, L, C)
         over a few tokens (N, T, C), without projecting the L image tokens in or out (every prompt
@@ -153,6 +198,17 @@ class TwoWayTransformer(nn.Module):
         )
         self.final_attn_token_to_image = Attention(embedding_dim, num_heads, downsample_rate)
         self.norm_final_attn = nn.LayerNorm(embedding_dim)
+
+    def reduce_cross_attention_precision(self) -> None:
+        """The fast path for a float32 transformer: the cross-attentions, whose products over the
+        4096 image tokens are most of its work, read bf16 (tf32 on CUDA) rounded inputs; the
+        tokens' self-attention and MLP stay exact. (`threedoi bench`, 5 queries: 107-110 -> 95 ms;
+        against the exact path, mask IoU min 0.982 -> 0.974, axis EA 0.956 -> 0.955. The whole
+        mask decoder in this mode, heads included: EA 0.951.)"""
+        for layer in self.layers:
+            layer.cross_attn_token_to_image.reduced_precision = True
+            layer.cross_attn_image_to_token.reduced_precision = True
+        self.final_attn_token_to_image.reduced_precision = True
 
     def forward(self, image_embedding: torch.Tensor, image_pe: torch.Tensor, point_embedding: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """image (1 or B, C, h, w), positions (1, C, h, w), tokens (B, T, C) -> tokens (B, T, C),
