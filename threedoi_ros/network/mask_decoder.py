@@ -12,7 +12,7 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-from .layers import MLP, LayerNorm2d
+from .layers import MLP, LayerNorm2d, linear
 from .transformer import TwoWayTransformer
 
 NUM_MASK_TOKENS = 4  # three multimask outputs + the single-mask output, as in SAM
@@ -96,7 +96,9 @@ class MaskDecoder(nn.Module):
         last axis. One prompt at a time: its intermediates stay in cache, and only the one-channel
         logits are shuffled into place. (Measured on 5 queries: chunks of 512 tokens cost 6 ms
         more in fp32 and 12 ms more in bf16 in extra calls; all prompts in one go, 6 ms more in
-        fp32.) Same arithmetic as the Sequential, without its slow transposed-convolution kernel.
+        fp32.) Same arithmetic as the Sequential, without its slow transposed-convolution kernel;
+        in bf16 the biases and the second GELU run in the products' epilogue (`linear`: 102 -> 99 ms
+        for 5 queries; float32 bitwise unchanged).
         """
         up1, norm, act1, up2, act2 = self.output_upscaling
         w1, b1 = _deconv_matrix(up1)
@@ -106,9 +108,9 @@ class MaskDecoder(nn.Module):
         hyper = hyper.to(w1.dtype)
         out = keys.new_empty((n, h * w, 16))  # per token: (a, b, c, d) offsets of its 4x4 pixels
         for i in range(n):
-            y = torch.addmm(b1, tokens[i], w1).view(-1, up1.weight.shape[1])  # rows: (token, a, b)
+            y = linear(tokens[i], w1.T, b1).view(-1, up1.weight.shape[1])  # rows: (token, a, b)
             y = act1(F.layer_norm(y, norm.weight.shape, norm.weight, norm.bias, norm.eps))
-            z = act2(torch.addmm(b2, y, w2).view(-1, up2.weight.shape[1]))  # rows: (token, a, b, c, d)
+            z = linear(y, w2.T, b2, act2).view(-1, up2.weight.shape[1])  # rows: (token, a, b, c, d)
             out[i] = (z @ hyper[i]).view(h * w, 16)
         logits = out.view(n, h, w, 2, 2, 2, 2)  # pixel (4y + 2a + c, 4x + 2b + d) is [y, x, a, b, c, d]
         return logits.permute(0, 1, 3, 5, 2, 4, 6).reshape(n, 4 * h, 4 * w)
