@@ -12,7 +12,7 @@ import torch
 
 from threedoi_ros import Predictor
 from threedoi_ros.benchmark import compare, encoder_flops, time_shares
-from threedoi_ros.network.transformer import Attention
+from threedoi_ros.network.transformer import Attention, reduced_precision_products
 from threedoi_ros.runtime import configure, cpu_has_amx_bf16, keep_freed_memory, physical_cores, resolve_precision
 
 
@@ -150,3 +150,12 @@ def test_cross_attention_in_reduced_precision_rounds_only_inside_its_call():
     with pytest.raises(RuntimeError):
         attn.tokens_to_image(tokens, image[:, :, :100], image)
     assert torch.backends.mkldnn.matmul.fp32_precision == before
+
+
+def test_reduced_precision_products_on_cuda_switch_cublas_to_tf32():
+    """The CUDA branch, run here: it sets cuBLAS's switch (the CPU's stays) and restores it."""
+    cuda, cpu = torch.backends.cuda.matmul, torch.backends.mkldnn.matmul
+    before = (cuda.fp32_precision, cpu.fp32_precision)
+    with reduced_precision_products(torch.device("cuda")):
+        assert (cuda.fp32_precision, cpu.fp32_precision) == ("tf32", before[1])
+    assert (cuda.fp32_precision, cpu.fp32_precision) == before
