@@ -305,8 +305,9 @@ def test_decoders_upscale_only_the_rows_the_model_frame_reads(tiny_predictor):
     sparse = net.prompt_encoder.embed_points(torch.tensor([[100.0, 200.0], [900.0, 700.0]]))
     dense = net.prompt_encoder.dense_embedding()
     with torch.no_grad():
-        full = net.affordance_decoder(embedding, positions, sparse, dense).low_res_logits
-        top = net.affordance_decoder(embedding, positions, sparse, dense, rows=LOW_RES_ROWS_USED).low_res_logits
+        image = net.affordance_decoder.image_tokens(embedding, positions, dense)
+        full = net.affordance_decoder(image, sparse).low_res_logits
+        top = net.affordance_decoder(image, sparse, rows=LOW_RES_ROWS_USED).low_res_logits
     assert full.shape == (2, 256, 256) and top.shape == (2, 196, 256)
     torch.testing.assert_close(top, full[:, :196], rtol=0, atol=0)
     for size in ((768, 1024), (192, 256)):

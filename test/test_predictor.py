@@ -81,13 +81,24 @@ def test_a_query_does_not_change_when_others_are_added(tiny_predictor, photos):
     np.testing.assert_array_equal(alone.box, crowd.box)
 
 
-def test_many_clicks_reuse_one_encoding(tiny_predictor, photos):
+def test_many_clicks_reuse_one_encoding(tiny_predictor, photos, monkeypatch):
+    """Clicks run only the prompt side: neither the encoder nor a decoder's image side again."""
     rgb = photos["AR_0Mi_dDnmF2Y_6_2610_15.jpg"]
+    net = tiny_predictor.net
     tiny_predictor.set_image(rgb)
     context = tiny_predictor._context
+    calls = []
+    for module in (net.image_encoder, net.mask_decoder.transformer, net.affordance_decoder.transformer):
+        for name in ("forward", "image_tokens"):
+            if hasattr(module, name):
+                original = getattr(module, name)
+                monkeypatch.setattr(module, name, lambda *a, _f=original, _n=name, **k: calls.append(_n) or _f(*a, **k))
     tiny_predictor.predict([[1.0, 1.0]])
     tiny_predictor.predict([[2.0, 2.0], [3.0, 3.0]])
     assert tiny_predictor._context is context
+    assert calls.count("forward") == 4 and "image_tokens" not in calls  # the two decoders' transformers, twice
+    tiny_predictor.set_image(rgb)
+    assert calls.count("image_tokens") == 2
 
 
 def test_different_points_give_different_answers(tiny_predictor, photos):

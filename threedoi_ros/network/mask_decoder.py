@@ -13,7 +13,7 @@ from torch import nn
 from torch.nn import functional as F
 
 from .layers import MLP, LayerNorm2d, linear
-from .transformer import TwoWayTransformer
+from .transformer import ImageTokens, TwoWayTransformer
 
 NUM_MASK_TOKENS = 4  # three multimask outputs + the single-mask output, as in SAM
 
@@ -56,29 +56,26 @@ class MaskDecoder(nn.Module):
         for name, classes in PROPERTY_HEADS.items() if properties else ():
             self.add_module(name, MLP(transformer_dim, transformer_dim, classes, 3))
 
-    def forward(
-        self,
-        image_embedding: torch.Tensor,
-        image_pe: torch.Tensor,
-        sparse_prompt: torch.Tensor,
-        dense_prompt: torch.Tensor,
-        rows: int | None = None,
-    ) -> DecoderOutput:
-        """image_embedding (1, C, h, w), image_pe (1, C, h, w), sparse (N, T, C), dense (1, C, h, w).
-
-        The image side is shared by the N prompts (not copied N times). Inputs are cast to the
-        dtype of the decoder's weights (float32, or bf16/fp16 on the fast path). `rows` limits the
-        upscaling to the top rows of the low-res map that are used (all 4h by default).
-        """
+    def image_tokens(self, image_embedding: torch.Tensor, image_pe: torch.Tensor, dense_prompt: torch.Tensor) -> ImageTokens:
+        """image_embedding (1, C, h, w), image_pe (1, C, h, w), dense (1, C, h, w) -> what every
+        prompt on this image shares, in the dtype of the decoder's weights (float32, or bf16/fp16
+        on the fast path). Computed once per image (`ThreeDOINet.encode`)."""
         dtype = self.iou_token.weight.dtype  # the transformer's
+        return self.transformer.image_tokens((image_embedding + dense_prompt).to(dtype), image_pe.to(dtype))
+
+    def forward(self, image: ImageTokens, sparse_prompt: torch.Tensor, rows: int | None = None) -> DecoderOutput:
+        """One image's tokens (`image_tokens`) and N prompts' sparse embeddings (N, T, C).
+
+        The image side is shared by the N prompts (not copied N times). `rows` limits the upscaling
+        to the top rows of the low-res map that are used (all 4h by default).
+        """
+        dtype = self.iou_token.weight.dtype
         n = sparse_prompt.shape[0]
         output_tokens = torch.cat([self.iou_token.weight, self.mask_tokens.weight], dim=0)
         tokens = torch.cat([output_tokens.unsqueeze(0).expand(n, -1, -1), sparse_prompt.to(dtype)], dim=1)
-        src = (image_embedding + dense_prompt).to(dtype)
-        image_pe = image_pe.to(dtype)
-        _, c, h, w = src.shape
+        (h, w), c = image.grid, image.keys.shape[-1]
 
-        hs, keys = self.transformer(src, image_pe, tokens)
+        hs, keys = self.transformer(image, tokens)
         mask_token_out = hs[:, 1, :]  # mask token 0: the single-mask output
 
         hyper = self.output_hypernetworks_mlps[0](mask_token_out.to(self.output_hypernetworks_mlps[0].layers[0].weight.dtype))

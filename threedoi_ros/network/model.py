@@ -16,6 +16,7 @@ from .config import DECODER_DIM, LOW_RES_ROWS_USED, VIT_B, EncoderConfig
 from .image_encoder import ImageEncoderViT
 from .mask_decoder import MaskDecoder
 from .prompt_encoder import PromptEncoder
+from .transformer import ImageTokens
 
 
 @dataclass(frozen=True)
@@ -24,6 +25,8 @@ class ImageContext:
 
     embedding: torch.Tensor  # (1, 256, 64, 64) image encoder output
     positions: torch.Tensor  # (1, 256, 64, 64) dense positional encoding of the embedding grid
+    mask_image: ImageTokens  # the mask decoder's image side, shared by every query
+    affordance_image: ImageTokens  # the affordance decoder's
 
 
 @dataclass
@@ -52,15 +55,23 @@ class ThreeDOINet(nn.Module):
         self.depth_query = nn.Embedding(2, DECODER_DIM)
 
     def encode(self, image: torch.Tensor) -> ImageContext:
-        """(1, 3, 1024, 1024) normalised, padded image -> its embedding and grid positions."""
-        return ImageContext(embedding=self.image_encoder(image), positions=self.prompt_encoder.dense_pe())
+        """(1, 3, 1024, 1024) normalised, padded image -> its embedding, grid positions and the
+        query decoders' image side."""
+        embedding, positions = self.image_encoder(image), self.prompt_encoder.dense_pe()
+        dense = self.prompt_encoder.dense_embedding()
+        return ImageContext(
+            embedding=embedding,
+            positions=positions,
+            mask_image=self.mask_decoder.image_tokens(embedding, positions, dense),
+            affordance_image=self.affordance_decoder.image_tokens(embedding, positions, dense),
+        )
 
     def decode_depth(self, context: ImageContext) -> torch.Tensor:
         """(1, 196, 256) low-resolution relative depth (the rows the model frame reads), prompted by
         the learned depth query."""
         sparse = self.depth_query.weight.unsqueeze(0)
-        dense = torch.zeros_like(context.embedding)
-        return self.depth_decoder(context.embedding, context.positions, sparse, dense, rows=LOW_RES_ROWS_USED).low_res_logits
+        image = self.depth_decoder.image_tokens(context.embedding, context.positions, torch.zeros_like(context.embedding))
+        return self.depth_decoder(image, sparse, rows=LOW_RES_ROWS_USED).low_res_logits
 
     def decode_queries(self, context: ImageContext, points: torch.Tensor) -> QueryOutputs:
         """Query points (N, 2), pixels (x, y) of the padded input -> per-query outputs.
@@ -68,10 +79,9 @@ class ThreeDOINet(nn.Module):
         The queries form a batch; no query sees another, so results do not depend on N.
         """
         sparse = self.prompt_encoder.embed_points(points)
-        dense = self.prompt_encoder.dense_embedding()
         # The padding under the image is cropped from the model frame: upscale only what it reads.
-        masks = self.mask_decoder(context.embedding, context.positions, sparse, dense, rows=LOW_RES_ROWS_USED)
-        affordance = self.affordance_decoder(context.embedding, context.positions, sparse, dense, rows=LOW_RES_ROWS_USED)
+        masks = self.mask_decoder(context.mask_image, sparse, rows=LOW_RES_ROWS_USED)
+        affordance = self.affordance_decoder(context.affordance_image, sparse, rows=LOW_RES_ROWS_USED)
         heads = masks.properties
         return QueryOutputs(
             mask_logits=masks.low_res_logits,

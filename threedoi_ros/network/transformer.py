@@ -6,6 +6,7 @@ import functools
 import math
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
+from dataclasses import dataclass
 
 import torch
 from torch import nn
@@ -72,15 +73,24 @@ class Attention(nn.Module):
         """(heads, head_dim, embedding_dim) view of a projection's weight."""
         return linear.weight.view(self.num_heads, -1, linear.weight.shape[1])
 
-    @_in_chosen_precision
     def forward(self, q: torch.Tensor, k: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
-        """Plain attention. Image tokens shared by every prompt (batch 1) are projected once, and
-        the prompts' queries are stacked as rows against them: broadcasting the batch instead
-        would copy the shared keys and values once per prompt."""
+        """Plain attention."""
+        return self.attend(q, *self.project(k, v))
+
+    @_in_chosen_precision
+    def project(self, k: torch.Tensor, v: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Keys and values (B, L, C) -> their projections split in heads, (B, heads, L, d) each."""
+        return self._heads(self.k_proj(k)), self._heads(self.v_proj(v))
+
+    @_in_chosen_precision
+    def attend(self, q: torch.Tensor, k: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+        """Attention of queries (N, T, C) over projected keys and values (`project`). Image tokens
+        shared by every prompt (batch 1) are projected once, and the prompts' queries are stacked
+        as rows against them: broadcasting the batch instead would copy the shared keys and values
+        once per prompt."""
         batch, n, _ = q.shape
         q = self._heads(self.q_proj(q))
         q = q / math.sqrt(q.shape[-1])
-        k, v = self._heads(self.k_proj(k)), self._heads(self.v_proj(v))
         heads, dim = q.shape[1], q.shape[3]
         shared = k.shape[0] == 1 < batch
         if shared:
@@ -152,6 +162,18 @@ def _tokens_to_image(attn: Attention, tokens: torch.Tensor, image_k: torch.Tenso
     return attn(tokens, image_k, image_v)
 
 
+@dataclass(frozen=True)
+class ImageTokens:
+    """What a transformer's first layer computes from one image alone, the same for every prompt
+    on it (and every click): computed once per image by `TwoWayTransformer.image_tokens`."""
+
+    keys: torch.Tensor  # (1, h*w, C) image embedding + dense prompt, token-major
+    positions: torch.Tensor  # (1, h*w, C) the grid's positional encoding, token-major
+    keys_with_positions: torch.Tensor  # (1, h*w, C) their sum, what the first layer attends by
+    first_projected: tuple[torch.Tensor, torch.Tensor]  # the first token->image attention's keys and values
+    grid: tuple[int, int]  # (h, w)
+
+
 class TwoWayAttentionBlock(nn.Module):
     """Token self-attention, token->image, MLP on tokens, image->token; post-norm after each."""
 
@@ -167,9 +189,18 @@ class TwoWayAttentionBlock(nn.Module):
         self.cross_attn_image_to_token = Attention(embedding_dim, num_heads, downsample_rate)
         self.skip_first_layer_pe = skip_first_layer_pe
 
-    def forward(self, queries: torch.Tensor, keys: torch.Tensor, query_pe: torch.Tensor, key_pe: torch.Tensor, keys_owned: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
+    def forward(
+        self,
+        queries: torch.Tensor,
+        keys: torch.Tensor,
+        keys_with_pe: torch.Tensor,
+        query_pe: torch.Tensor,
+        keys_owned: bool = False,
+        projected: tuple[torch.Tensor, torch.Tensor] | None = None,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         """`keys_owned`: the caller made `keys` (per prompt) for this layer alone, so the layer may
-        overwrite it."""
+        overwrite it. `projected`: the token->image attention's keys and values, when the caller
+        already has them (the first layer's, from `ImageTokens`)."""
         if self.skip_first_layer_pe:
             # The first layer replaces the tokens by their self-attention (no residual), as SAM does.
             queries = self.self_attn(queries, queries, queries)
@@ -178,12 +209,13 @@ class TwoWayAttentionBlock(nn.Module):
             queries = queries + self.self_attn(q, q, queries)
         queries = self.norm1(queries)
 
-        k = keys + key_pe
-        queries = self.norm2(queries + _tokens_to_image(self.cross_attn_token_to_image, queries + query_pe, k, keys))
+        to_image, tokens = self.cross_attn_token_to_image, queries + query_pe
+        mixed = to_image.attend(tokens, *projected) if projected is not None else _tokens_to_image(to_image, tokens, keys_with_pe, keys)
+        queries = self.norm2(queries + mixed)
         queries = self.norm3(queries + self.mlp(queries))
 
         q = queries + query_pe
-        keys = self.norm4(self.cross_attn_image_to_token.image_to_tokens(k, q, queries, residual=keys, overwrite_residual=keys_owned))
+        keys = self.norm4(self.cross_attn_image_to_token.image_to_tokens(keys_with_pe, q, queries, residual=keys, overwrite_residual=keys_owned))
         return queries, keys
 
 
@@ -210,16 +242,28 @@ class TwoWayTransformer(nn.Module):
             layer.cross_attn_image_to_token.reduced_precision = True
         self.final_attn_token_to_image.reduced_precision = True
 
-    def forward(self, image_embedding: torch.Tensor, image_pe: torch.Tensor, point_embedding: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """image (1 or B, C, h, w), positions (1, C, h, w), tokens (B, T, C) -> tokens (B, T, C),
-        image tokens (B, h*w, C). An image batch of 1 is shared by all B prompts until the first
-        layer makes the image tokens prompt-specific."""
+    def image_tokens(self, image_embedding: torch.Tensor, image_pe: torch.Tensor) -> ImageTokens:
+        """One image (1, C, h, w) and its positions (1, C, h, w) -> the first layer's image side.
+
+        Per image, not per prompt: 4 to 7 ms of every 5-query call otherwise (two decoders)."""
+        if image_embedding.shape[0] != 1:
+            raise ValueError(f"image_embedding: one image (batch 1), got batch {image_embedding.shape[0]}")
         # token-major and contiguous: every later op on the 4096 image tokens streams through memory
         keys = image_embedding.flatten(2).transpose(1, 2).contiguous()
-        key_pe = image_pe.flatten(2).transpose(1, 2).contiguous()
-        queries = point_embedding
+        positions = image_pe.flatten(2).transpose(1, 2).contiguous()
+        keys_with_positions = keys + positions
+        first_projected = self.layers[0].cross_attn_token_to_image.project(keys_with_positions, keys)
+        return ImageTokens(keys, positions, keys_with_positions, first_projected, (image_embedding.shape[2], image_embedding.shape[3]))
+
+    def forward(self, image: ImageTokens, point_embedding: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """One image's tokens and the prompts' tokens (B, T, C) -> tokens (B, T, C), image tokens
+        (B, h*w, C). The image is shared by all B prompts until the first layer makes its tokens
+        prompt-specific."""
+        queries, keys, keys_with_pe, projected = point_embedding, image.keys, image.keys_with_positions, image.first_projected
         for i, layer in enumerate(self.layers):  # after the first layer the image tokens are the previous layer's output
-            queries, keys = layer(queries, keys, point_embedding, key_pe, keys_owned=i > 0)
+            if i > 0:
+                keys_with_pe, projected = keys + image.positions, None
+            queries, keys = layer(queries, keys, keys_with_pe, point_embedding, keys_owned=i > 0, projected=projected)
         keys = keys.expand(queries.shape[0], -1, -1)
-        attn_out = _tokens_to_image(self.final_attn_token_to_image, queries + point_embedding, keys + key_pe, keys)
+        attn_out = _tokens_to_image(self.final_attn_token_to_image, queries + point_embedding, keys + image.positions, keys)
         return self.norm_final_attn(queries + attn_out), keys
