@@ -159,3 +159,15 @@ def test_reduced_precision_products_on_cuda_switch_cublas_to_tf32():
     with reduced_precision_products(torch.device("cuda")):
         assert (cuda.fp32_precision, cpu.fp32_precision) == ("tf32", before[1])
     assert (cuda.fp32_precision, cpu.fp32_precision) == before
+
+
+def test_reduced_precision_products_stay_exact_on_a_torch_without_the_switch(monkeypatch):
+    """An older torch has no `torch.backends.mkldnn.matmul`: the flagged attention then computes
+    exactly what the unflagged one does, instead of failing on the first query."""
+    torch.manual_seed(0)
+    attn = Attention(256, 8, downsample_rate=2).requires_grad_(False)
+    tokens, image = torch.randn(3, 7, 256), torch.randn(3, 4096, 256)
+    exact = attn.tokens_to_image(tokens, image, image)
+    monkeypatch.delattr(type(torch.backends.mkldnn), "matmul")  # a module whose attributes live on its class
+    attn.reduced_precision = True
+    torch.testing.assert_close(attn.tokens_to_image(tokens, image, image), exact, rtol=0, atol=0)

@@ -18,8 +18,12 @@ from .layers import MLPBlock
 def reduced_precision_products(device: torch.device) -> Iterator[None]:
     """float32 matrix products that read their inputs rounded to bf16 (CPU: oneDNN on AMX) or tf32
     (CUDA) and accumulate and return float32. Torch's switch is process-wide, so it is set only
-    for the duration of the block and restored even if the block raises."""
-    backend = torch.backends.cuda.matmul if device.type == "cuda" else torch.backends.mkldnn.matmul
+    for the duration of the block and restored even if the block raises. A torch without the
+    switch (an older one, e.g. a user's own CUDA wheel) keeps the products exact."""
+    backend = torch.backends.cuda.matmul if device.type == "cuda" else getattr(torch.backends.mkldnn, "matmul", None)
+    if not hasattr(backend, "fp32_precision"):
+        yield
+        return
     previous = backend.fp32_precision
     backend.fp32_precision = "tf32" if device.type == "cuda" else "bf16"
     try:
