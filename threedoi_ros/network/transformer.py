@@ -34,8 +34,9 @@ def reduced_precision_products(device: torch.device) -> Iterator[None]:
 
 def _times_transposed(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     """a @ b^T for batches (N, M, C) and (N, L, C). A batch of one goes through the plain matrix
-    product: torch's batched one first copies a transposed operand when there is one batch in
-    bf16-input mode (2.4 ms of a 1-query predict's 3 ms per call), and is slower in float32 too."""
+    product: with a batch of one in bf16-input mode torch's batched product first copies the
+    transposed operand (2.8 against 0.2 ms for 56 x 256 by 4096 x 256), and in float32 it is
+    slower too (0.7 against 0.5 ms)."""
     if a.shape[0] == 1:
         return (a[0] @ b[0].T).unsqueeze(0)
     return a @ b.transpose(1, 2)
@@ -249,7 +250,8 @@ class TwoWayTransformer(nn.Module):
     def image_tokens(self, image_embedding: torch.Tensor, image_pe: torch.Tensor) -> ImageTokens:
         """One image (1, C, h, w) and its positions (1, C, h, w) -> the first layer's image side.
 
-        Per image, not per prompt: 4 to 7 ms of every 5-query call otherwise (two decoders)."""
+        Per image, not per prompt: for the two query decoders, 5 ms (float32) or 2.5 ms (bf16) of
+        every `predict` otherwise."""
         if image_embedding.shape[0] != 1:
             raise ValueError(f"image_embedding: one image (batch 1), got batch {image_embedding.shape[0]}")
         # token-major and contiguous: every later op on the 4096 image tokens streams through memory
