@@ -159,14 +159,6 @@ class Attention(nn.Module):
         return torch.baddbmm(residual, attn.transpose(1, 2), v_out)
 
 
-def _tokens_to_image(attn: Attention, tokens: torch.Tensor, image_k: torch.Tensor, image_v: torch.Tensor) -> torch.Tensor:
-    """Image tokens shared by all prompts (batch 1) are cheapest projected once; per-prompt
-    image tokens are cheapest never projected."""
-    if image_k.shape[0] == tokens.shape[0]:
-        return attn.tokens_to_image(tokens, image_k, image_v)
-    return attn(tokens, image_k, image_v)
-
-
 @dataclass(frozen=True)
 class ImageTokens:
     """What a transformer's first layer computes from one image alone, the same for every prompt
@@ -215,7 +207,7 @@ class TwoWayAttentionBlock(nn.Module):
         queries = self.norm1(queries)
 
         to_image, tokens = self.cross_attn_token_to_image, queries + query_pe
-        mixed = to_image.attend(tokens, *projected) if projected is not None else _tokens_to_image(to_image, tokens, keys_with_pe, keys)
+        mixed = to_image.attend(tokens, *projected) if projected is not None else to_image.tokens_to_image(tokens, keys_with_pe, keys)
         queries = self.norm2(queries + mixed)
         queries = self.norm3(queries + self.mlp(queries))
 
@@ -270,6 +262,5 @@ class TwoWayTransformer(nn.Module):
             if i > 0:
                 keys_with_pe, projected = keys + image.positions, None
             queries, keys = layer(queries, keys, keys_with_pe, point_embedding, keys_owned=i > 0, projected=projected)
-        keys = keys.expand(queries.shape[0], -1, -1)
-        attn_out = _tokens_to_image(self.final_attn_token_to_image, queries + point_embedding, keys + image.positions, keys)
+        attn_out = self.final_attn_token_to_image.tokens_to_image(queries + point_embedding, keys + image.positions, keys)
         return self.norm_final_attn(queries + attn_out), keys
