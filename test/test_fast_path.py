@@ -128,13 +128,17 @@ def test_time_shares_split_kernels_from_the_rest():
     assert only_elementwise.attention == 0 and only_elementwise.products == 0 and only_elementwise.other > 0
 
 
+def _cross_attention() -> tuple[Attention, torch.Tensor, torch.Tensor]:
+    """A decoder-sized cross-attention (not flagged) and its tokens and image tokens."""
+    torch.manual_seed(0)
+    return Attention(256, 8, downsample_rate=2).requires_grad_(False), torch.randn(3, 7, 256), torch.randn(3, 4096, 256)
+
+
 def test_cross_attention_in_reduced_precision_rounds_only_inside_its_call():
     """The products of a flagged attention read rounded inputs (on this AMX machine: bf16), so
     its output moves by about bf16's resolution and no more; the process-wide switch is back to
     what it was afterwards, also when the call fails."""
-    torch.manual_seed(0)
-    attn = Attention(256, 8, downsample_rate=2).requires_grad_(False)
-    tokens, image = torch.randn(3, 7, 256), torch.randn(3, 4096, 256)
+    attn, tokens, image = _cross_attention()
     exact = attn.tokens_to_image(tokens, image, image)
     exact_update = attn.image_to_tokens(image, tokens, tokens, residual=image)
     attn.reduced_precision = True
@@ -164,9 +168,7 @@ def test_reduced_precision_products_on_cuda_switch_cublas_to_tf32():
 def test_reduced_precision_products_stay_exact_on_a_torch_without_the_switch(monkeypatch):
     """An older torch has no `torch.backends.mkldnn.matmul`: the flagged attention then computes
     exactly what the unflagged one does, instead of failing on the first query."""
-    torch.manual_seed(0)
-    attn = Attention(256, 8, downsample_rate=2).requires_grad_(False)
-    tokens, image = torch.randn(3, 7, 256), torch.randn(3, 4096, 256)
+    attn, tokens, image = _cross_attention()
     exact = attn.tokens_to_image(tokens, image, image)
     monkeypatch.delattr(type(torch.backends.mkldnn), "matmul")  # a module whose attributes live on its class
     attn.reduced_precision = True
