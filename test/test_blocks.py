@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import math
 
 import numpy as np
@@ -10,7 +11,7 @@ import torch
 
 import reference as ref
 from threedoi_ros.axis import decode_axis, encode_axis
-from threedoi_ros.network.image_encoder import folded_attention, masked_attention, relative_position_table, window_partition, window_unpartition
+from threedoi_ros.network.image_encoder import PatchEmbed, biased_attention, folded_attention, masked_attention, relative_position_table, window_partition, window_unpartition
 from threedoi_ros.network.prompt_encoder import PromptEncoder
 from threedoi_ros.postprocess import box_from_mask, low_res_to_model_frame, resize_maps
 from threedoi_ros.preprocess import image_to_input, points_to_model
@@ -260,9 +261,10 @@ def test_window_padding_with_the_bias_equals_projecting_zero_tokens():
 
 
 @pytest.mark.parametrize("batch, grid", [(1, 40), (6, 14)], ids=["global", "windows"])
-def test_both_forms_of_biased_attention_equal_the_explicit_softmax(batch, grid):
-    """The masked form (exact path) and the folded form (fast path) against softmax with the
-    bias written out, rel_h[i, row(j)] + rel_w[i, col(j)], in float64."""
+def test_every_form_of_biased_attention_equals_the_explicit_softmax(batch, grid):
+    """The masked form (exact path), the folded form and the folded form by quadrants of the
+    key grid (fast path) against softmax with the bias written out,
+    rel_h[i, row(j)] + rel_w[i, col(j)], in float64."""
     torch.manual_seed(0)
     length = grid * grid
     q, k, v = (torch.randn(batch, 3, length, 16, dtype=torch.float64) for _ in range(3))
@@ -272,12 +274,47 @@ def test_both_forms_of_biased_attention_equal_the_explicit_softmax(batch, grid):
     expected = torch.softmax(q @ k.transpose(-1, -2) / 4.0 + bias, dim=-1) @ v
     torch.testing.assert_close(masked_attention(q, k, v, rel_h, rel_w), expected, rtol=1e-10, atol=1e-10)
     torch.testing.assert_close(folded_attention(q, k, v, rel_h, rel_w), expected, rtol=1e-10, atol=1e-10)
+    torch.testing.assert_close(folded_attention(q, k, v, rel_h, rel_w, quadrants=True), expected, rtol=1e-10, atol=1e-10)
     # bf16 builds the mask as a product with the one-hot position code instead of a broadcast sum
     low = [x.bfloat16() for x in (q, k, v, rel_h, rel_w)]
     bias = low[3].double()[..., rows] + low[4].double()[..., cols]
     expected = torch.softmax(low[0].double() @ low[1].double().transpose(-1, -2) / 4.0 + bias, dim=-1) @ low[2].double()
-    for form in (masked_attention, folded_attention):
+    for form in (masked_attention, folded_attention, functools.partial(folded_attention, quadrants=True)):
         torch.testing.assert_close(form(*low).double(), expected, rtol=0.0, atol=0.05)
+
+
+@pytest.mark.parametrize("grid, kernel_calls", [(40, 4), (39, 0)], ids=["even", "odd"])
+def test_fast_global_attention_folds_by_quadrants_where_the_grid_halves(monkeypatch, grid, kernel_calls):
+    """bf16 on the CPU, longer than a window: four calls of the CPU kernel, one per quadrant,
+    where the grid's sides are even, else the whole fold through the generic entry point; the
+    result equals the float64 softmax either way."""
+    from threedoi_ros.network import image_encoder
+
+    calls = []
+    kernel = image_encoder._FUSED_CPU_ATTENTION
+    monkeypatch.setattr(image_encoder, "_FUSED_CPU_ATTENTION", lambda *args, **kwargs: calls.append(args[1].shape[-2]) or kernel(*args, **kwargs))
+    torch.manual_seed(1)
+    length = grid * grid
+    q, k, v = (torch.randn(1, 2, length, 16).bfloat16() for _ in range(3))
+    rel_h, rel_w = torch.randn(1, 2, length, grid).bfloat16(), torch.randn(1, 2, length, grid).bfloat16()
+    got = biased_attention(q, k, v, rel_h, rel_w)
+    assert calls == [length // 4] * kernel_calls  # each call sees one quadrant's keys
+    rows, cols = torch.arange(length) // grid, torch.arange(length) % grid
+    bias = rel_h.double()[..., rows] + rel_w.double()[..., cols]
+    expected = torch.softmax(q.double() @ k.double().transpose(-1, -2) / 4.0 + bias, dim=-1) @ v.double()
+    torch.testing.assert_close(got.double(), expected, rtol=0.0, atol=0.05)
+    if kernel_calls:
+        assert got.transpose(1, 2).is_contiguous()  # token-major: the heads' concatenation is a view
+
+
+def test_patch_embedding_equals_the_strided_convolution():
+    embed = PatchEmbed(16, 24).double()
+    x = torch.randn(2, 3, 64, 48, dtype=torch.float64)
+    with torch.no_grad():
+        expected = embed.proj(x).permute(0, 2, 3, 1)
+        got = embed(x)
+    assert got.shape == (2, 4, 3, 24)
+    torch.testing.assert_close(got, expected, rtol=1e-12, atol=1e-12)
 
 
 @pytest.mark.parametrize("act", [None, torch.nn.GELU(), torch.nn.ReLU()], ids=["none", "gelu", "relu"])

@@ -59,12 +59,14 @@ QUERY_CHUNK = 1024
 def biased_attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, rel_h: torch.Tensor, rel_w: torch.Tensor) -> torch.Tensor:
     """softmax(q k^T / sqrt(d) + bias) v for (B, heads, L, d) tensors and the decomposed bias.
 
-    Two exact forms; which is faster depends on the arithmetic and the length (measured on AMX,
-    per block: global fp32 masked 0.38 s, folded 0.61 s; global bf16 masked 0.19 s, folded
-    0.13 s; 14x14 windows bf16 masked 17 ms, folded 30 ms).
+    Exact forms; which is faster depends on the arithmetic and the length (measured on AMX, per
+    block: global fp32 masked 0.38 s, folded 0.61 s; global bf16 masked 0.19 s, folded 0.12 s,
+    folded by quadrants 0.11 s; 14x14 windows bf16 masked 17 ms, folded 30 ms). Folding by
+    quadrants needs the CPU kernel's log-sum-exp and a grid of even sides.
     """
     if q.dtype != torch.float32 and q.shape[-2] > FOLD_MIN_LENGTH:
-        return folded_attention(q, k, v, rel_h, rel_w)
+        quadrants = q.device.type == "cpu" and _FUSED_CPU_ATTENTION is not None and rel_h.shape[-1] % 2 == 0 and rel_w.shape[-1] % 2 == 0
+        return folded_attention(q, k, v, rel_h, rel_w, quadrants)
     return masked_attention(q, k, v, rel_h, rel_w)
 
 
@@ -74,25 +76,34 @@ FOLD_MIN_LENGTH = 1024
 
 
 def masked_attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, rel_h: torch.Tensor, rel_w: torch.Tensor) -> torch.Tensor:
-    """The bias as an additive mask, built one chunk of query rows at a time into one buffer.
-
-    In float32 the mask is a broadcast sum; in bf16/fp16 that broadcast is ten times slower than
-    the same sum as a product with the keys' one-hot position code, which gives identical bits
-    (each entry adds exactly two terms) on the matrix units.
-    """
+    """The bias as an additive mask; for long sequences built one chunk of query rows at a time
+    into one buffer. A window's mask is small, and its single call's token-major output is
+    returned as it is (copying it cost 0.6 ms per block)."""
     h, w = rel_h.shape[-1], rel_w.shape[-1]
     length = q.shape[-2]
     code = None if q.dtype == torch.float32 else position_code(h, w, q.dtype, q.device)
+    if length <= QUERY_CHUNK:
+        return F.scaled_dot_product_attention(q, k, v, attn_mask=_bias(rel_h, rel_w, code))
     out = torch.empty_like(q)
-    buffer = q.new_empty((*rel_h.shape[:-2], min(QUERY_CHUNK, length), h, w)) if code is None else None
+    buffer = q.new_empty((*rel_h.shape[:-2], QUERY_CHUNK, h, w)) if code is None else None
     for start in range(0, length, QUERY_CHUNK):
         rows = slice(start, min(start + QUERY_CHUNK, length))
-        if code is not None:
-            bias = torch.cat([rel_h[..., rows, :], rel_w[..., rows, :]], dim=-1) @ code.T
-        else:
-            bias = torch.add(rel_h[..., rows, :, None], rel_w[..., rows, None, :], out=buffer[..., : rows.stop - rows.start, :, :]).flatten(-2)
+        into = buffer[..., : rows.stop - rows.start, :, :] if buffer is not None else None
+        bias = _bias(rel_h[..., rows, :], rel_w[..., rows, :], code, into)
         out[..., rows, :] = F.scaled_dot_product_attention(q[..., rows, :], k, v, attn_mask=bias)
     return out
+
+
+def _bias(rel_h: torch.Tensor, rel_w: torch.Tensor, code: torch.Tensor | None, out: torch.Tensor | None = None) -> torch.Tensor:
+    """bias[i, j] = rel_h[i, row(j)] + rel_w[i, col(j)] as an (..., queries, h * w) mask.
+
+    In float32 a broadcast sum (into `out` when given); in bf16/fp16 that broadcast is ten times
+    slower than the same sum as a product with the keys' one-hot position `code`, which gives
+    identical bits (each entry adds exactly two terms) on the matrix units.
+    """
+    if code is not None:
+        return torch.cat([rel_h, rel_w], dim=-1) @ code.T
+    return torch.add(rel_h[..., :, None], rel_w[..., None, :], out=out).flatten(-2)
 
 
 @functools.lru_cache(maxsize=8)
@@ -106,29 +117,66 @@ def position_code(h: int, w: int, dtype: torch.dtype, device: torch.device) -> t
         return torch.cat([F.one_hot(token // w, h), F.one_hot(token % w, w)], dim=-1).to(dtype)
 
 
-def folded_attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, rel_h: torch.Tensor, rel_w: torch.Tensor) -> torch.Tensor:
+# The CPU fused kernel called directly, for the log-sum-exp it returns beside the output.
+_FUSED_CPU_ATTENTION = getattr(torch.ops.aten, "_scaled_dot_product_flash_attention_for_cpu", None)
+
+
+def folded_attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, rel_h: torch.Tensor, rel_w: torch.Tensor, quadrants: bool = False) -> torch.Tensor:
     """The bias folded into the dot product, so the fused kernel runs without any mask.
 
     bias[i, j] = rel_h[i, row(j)] + rel_w[i, col(j)] is the dot product of [rel_h_i, rel_w_i] with
     the one-hot code of key j's row and column, so q' = [q / sqrt(d), rel_h, rel_w] against
     k' = [k, one-hot] gives the biased logits at scale 1. v is zero-padded to the same width
     because the fused CPU kernel needs one head size.
+
+    With `quadrants`, each quadrant of the key grid is attended in turn: its code is half as
+    wide, so the heads widen by h/2 + w/2 instead of h + w (to 128 instead of 192 on the 64 x 64
+    grid), and the four partial softmaxes merge exactly by their log-sum-exp, which only the CPU
+    kernel returns (per global bf16 block here: 117-129 -> 101-109 ms).
     """
     h, w = rel_h.shape[-1], rel_w.shape[-1]
+    rows, cols = (h // 2, w // 2) if quadrants else (h, w)
     dim = q.shape[-1]
-    shape = (*q.shape[:-1], dim + h + w)
+    lead = q.shape[:-2]
+    width = dim + rows + cols
     # Each part written once into place (concatenating and padding cost 9 against 6 ms a block).
-    q_folded = q.new_empty(shape)
-    q_folded[..., :dim] = q
-    q_folded[..., :dim] *= dim**-0.5
-    q_folded[..., dim : dim + h] = rel_h
-    q_folded[..., dim + h :] = rel_w
-    k_folded = k.new_empty(shape)
-    k_folded[..., :dim] = k
-    k_folded[..., dim:] = position_code(h, w, q.dtype, q.device)
-    v_padded = v.new_zeros(shape)
-    v_padded[..., :dim] = v
-    return F.scaled_dot_product_attention(q_folded, k_folded, v_padded, scale=1.0)[..., :dim]
+    q_folded = q.new_empty((*lead, q.shape[-2], width))
+    torch.mul(q, dim**-0.5, out=q_folded[..., :dim])
+    k_grid, v_grid = k.unflatten(-2, (h, w)), v.unflatten(-2, (h, w))
+    k_folded = k.new_empty((*lead, rows, cols, width))
+    k_folded[..., dim:] = position_code(rows, cols, q.dtype, q.device).view(rows, cols, -1)
+    v_padded = v.new_zeros((*lead, rows, cols, width))
+    parts = []
+    for top in range(0, h, rows):
+        for left in range(0, w, cols):
+            q_folded[..., dim : dim + rows] = rel_h[..., top : top + rows]
+            q_folded[..., dim + rows :] = rel_w[..., left : left + cols]
+            k_folded[..., :dim] = k_grid[..., top : top + rows, left : left + cols, :]
+            v_padded[..., :dim] = v_grid[..., top : top + rows, left : left + cols, :]
+            keys, values = k_folded.flatten(-3, -2), v_padded.flatten(-3, -2)
+            if not quadrants:  # the whole grid at once
+                return F.scaled_dot_product_attention(q_folded, keys, values, scale=1.0)[..., :dim]
+            out, log_sum = _FUSED_CPU_ATTENTION(q_folded, keys, values, scale=1.0)[:2]
+            parts.append((out[..., :dim], log_sum))
+    return _merge_softmaxes(parts)
+
+
+def _merge_softmaxes(parts: list[tuple[torch.Tensor, torch.Tensor]]) -> torch.Tensor:
+    """One attention output from (output, log-sum-exp) pairs over disjoint sets of keys.
+
+    Each part's share of the whole softmax is its exp(log-sum-exp), normalised; the merge runs in
+    at least float32 and token-major like the kernel's own output, so that the heads'
+    concatenation after it is a view.
+    """
+    first = parts[0][0]
+    batch, heads, length, dim = first.shape
+    dtype = torch.promote_types(first.dtype, torch.float32)
+    shares = torch.softmax(torch.stack([log_sum for _, log_sum in parts]).to(dtype), dim=0).unsqueeze(-1)
+    merged = torch.empty((batch, length, heads, dim), dtype=dtype, device=first.device).transpose(1, 2)
+    torch.mul(first, shares[0], out=merged)
+    for (out, _), share in zip(parts[1:], shares[1:]):
+        merged.addcmul_(out, share)
+    return merged.to(first.dtype)
 
 
 class Attention(nn.Module):
@@ -254,10 +302,17 @@ class PatchEmbed(nn.Module):
 
     def __init__(self, patch: int, embed_dim: int) -> None:
         super().__init__()
+        self.patch = patch
         self.proj = nn.Conv2d(3, embed_dim, kernel_size=patch, stride=patch)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.proj(x).permute(0, 2, 3, 1).contiguous()
+        """The strided convolution as one matrix product over the patches laid out as rows: the
+        same sums (fp32 differs by reordering only), 21 -> 3 ms in bf16 and 31 -> 17 ms in fp32."""
+        batch, channels, height, width = x.shape
+        p = self.patch
+        rows, cols = height // p, width // p
+        patches = x.reshape(batch, channels, rows, p, cols, p).permute(0, 2, 4, 1, 3, 5).reshape(batch, rows, cols, channels * p * p)
+        return linear(patches, self.proj.weight.flatten(1), self.proj.bias)
 
 
 class ImageEncoderViT(nn.Module):
