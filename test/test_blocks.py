@@ -333,6 +333,24 @@ def test_bf16_linear_with_its_epilogue_equals_linear_then_activation(act):
     torch.testing.assert_close(got.double(), reference, rtol=0.02, atol=0.02)
 
 
+@pytest.mark.parametrize("dtype", [torch.bfloat16, torch.float32], ids=["bf16", "fp32"])
+def test_linear_adds_the_residual(dtype):
+    """The residual sum in the product's epilogue (oneDNN, bf16) or after it (fp32, bitwise as
+    before)."""
+    from threedoi_ros.network import layers
+
+    torch.manual_seed(0)
+    layer = torch.nn.Linear(96, 64).to(dtype)
+    x, residual = torch.randn(2, 7, 96).to(dtype), torch.randn(2, 7, 64).to(dtype)
+    with torch.no_grad():
+        got = layers.linear(x, layer.weight, layer.bias, residual=residual)
+        if dtype == torch.float32:
+            assert torch.equal(got, residual + layer(x))
+        reference = torch.nn.functional.linear(x.double(), layer.weight.double(), layer.bias.double()) + residual.double()
+    assert got.dtype == dtype and got.shape == (2, 7, 64)
+    torch.testing.assert_close(got.double(), reference, rtol=0.02, atol=0.02)
+
+
 def test_decoders_upscale_only_the_rows_the_model_frame_reads(tiny_predictor):
     from threedoi_ros.network.config import LOW_RES_ROWS_USED
 

@@ -148,8 +148,8 @@ def folded_attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, rel_h: t
     v_padded = v.new_zeros((*lead, rows, cols, width))
     parts = []
     for top in range(0, h, rows):
+        q_folded[..., dim : dim + rows] = rel_h[..., top : top + rows]
         for left in range(0, w, cols):
-            q_folded[..., dim : dim + rows] = rel_h[..., top : top + rows]
             q_folded[..., dim + rows :] = rel_w[..., left : left + cols]
             k_folded[..., :dim] = k_grid[..., top : top + rows, left : left + cols, :]
             v_padded[..., :dim] = v_grid[..., top : top + rows, left : left + cols, :]
@@ -193,9 +193,9 @@ class Attention(nn.Module):
         self.rel_pos_w = nn.Parameter(torch.zeros(2 * input_size[1] - 1, head_dim))
         self.window = window
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        """Normalised tokens (B, H, W, C) -> attention output (B, H, W, C), before the residual,
-        computed in the dtype of the weights (see `set_compute_dtype`)."""
+    def forward(self, x: torch.Tensor, residual: torch.Tensor | None = None) -> torch.Tensor:
+        """Normalised tokens (B, H, W, C) -> attention output (B, H, W, C), plus `residual` when
+        given, computed in the dtype of the weights (see `set_compute_dtype`)."""
         h, w = x.shape[1], x.shape[2]
         qkv = linear(x, self.qkv.weight, self.qkv.bias)
         if self.window:
@@ -205,7 +205,7 @@ class Attention(nn.Module):
         out = self._attend(qkv)
         if self.window:
             out = window_unpartition(out, self.window, padded, (h, w))
-        return linear(out, self.proj.weight, self.proj.bias)
+        return linear(out, self.proj.weight, self.proj.bias, residual=residual)
 
     def _attend(self, qkv: torch.Tensor) -> torch.Tensor:
         batch, gh, gw, _ = qkv.shape
@@ -293,8 +293,8 @@ class Block(nn.Module):
         self.mlp = MLPBlock(dim, int(dim * mlp_ratio), nn.GELU)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        x = x + self.attn(self.norm1(x))
-        return x + self.mlp(self.norm2(x))
+        x = self.attn(self.norm1(x), residual=x)
+        return self.mlp(self.norm2(x), residual=x)
 
 
 class PatchEmbed(nn.Module):

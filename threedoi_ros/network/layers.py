@@ -40,19 +40,25 @@ def _onednn_bf16_linear() -> bool:
 _HAS_ONEDNN_LINEAR = _onednn_bf16_linear()
 
 
-def linear(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor, act: nn.Module | None = None) -> torch.Tensor:
-    """act(x W^T + b) in the weight's dtype, for a (out, in) weight as nn.Linear stores it.
+def linear(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor, act: nn.Module | None = None, residual: torch.Tensor | None = None) -> torch.Tensor:
+    """act(x W^T + b), plus `residual` when given, in the weight's dtype, for a (out, in) weight
+    as nn.Linear stores it.
 
-    On the CPU in bf16 this is one oneDNN call with the bias and the activation in its epilogue:
-    torch's linear first copies the bias into every output row, and the activation is another
-    pass over the output (together about 0.1 s of a 1.5 s ViT-B encoding).
+    On the CPU in bf16 this is one oneDNN call with the bias and the activation (or the residual
+    sum) in its epilogue: torch's linear first copies the bias into every output row, and the
+    activation and the sum are each another pass over the output (together about 0.1 s of a
+    1.5 s ViT-B encoding; the residual sums alone 5 to 10 ms).
     """
     x = x.to(weight.dtype)
     if x.device.type == "cpu" and x.dtype == torch.bfloat16 and _HAS_ONEDNN_LINEAR and (act is None or type(act) in _EPILOGUES):
-        attr, algorithm = _EPILOGUES[type(act)] if act is not None else ("none", "")
-        return torch.ops.mkldnn._linear_pointwise(x, weight, bias, attr, [], algorithm)
+        if residual is not None and act is None:
+            return torch.ops.mkldnn._linear_pointwise.binary(x, residual.to(x.dtype), weight, bias, "add")
+        if residual is None:
+            attr, algorithm = _EPILOGUES[type(act)] if act is not None else ("none", "")
+            return torch.ops.mkldnn._linear_pointwise(x, weight, bias, attr, [], algorithm)
     y = F.linear(x, weight, bias)
-    return y if act is None else act(y)
+    y = y if act is None else act(y)
+    return y if residual is None else residual + y
 
 
 class MLPBlock(nn.Module):
@@ -64,8 +70,9 @@ class MLPBlock(nn.Module):
         self.lin2 = nn.Linear(mlp_dim, embedding_dim)
         self.act = act()
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return linear(linear(x, self.lin1.weight, self.lin1.bias, self.act), self.lin2.weight, self.lin2.bias)
+    def forward(self, x: torch.Tensor, residual: torch.Tensor | None = None) -> torch.Tensor:
+        """The MLP's output, plus `residual` when given (summed in the last product's epilogue)."""
+        return linear(linear(x, self.lin1.weight, self.lin1.bias, self.act), self.lin2.weight, self.lin2.bias, residual=residual)
 
 
 class MLP(nn.Module):
