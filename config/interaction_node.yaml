@@ -20,8 +20,8 @@ interaction_node:
     query_depth: 10          # history depth of the (reliable) query subscriptions
     output_depth: 5          # history depth of the (reliable) outputs
     tracking: false          # true: answer the last query set on every new frame
-    stamp_tolerance: 0.0     # s; stamped queries and depth images match an image this close (0: exact)
-    query_timeout: 2.0       # s a stamped query waits for its image
+    stamp_tolerance: 0.0     # s; stamped queries, depth images and camera infos match an image this close (0: exact)
+    query_timeout: 2.0       # s a stamped query waits for its image (a frame for its own camera info)
     frame_cache: 30          # recent frames kept for stamped queries
     pending_queries: 16      # queries waiting for inference before the oldest is dropped
 

@@ -28,8 +28,8 @@ from visualization_msgs.msg import MarkerArray
 
 from msg_adapters import camera_info, diagnostics, evaluation, image, interactions, markers, queries
 from msg_adapters.messages import stamp_key
-from threedoi_ros.answer import FrameAnswer, answer_frame
-from threedoi_ros.geometry import LiftSettings
+from threedoi_ros.answer import FrameAnswer, answer_frame, intrinsics_fit
+from threedoi_ros.geometry import Intrinsics, LiftSettings
 from threedoi_ros.overlay import draw_overlay, heat_overlay
 from threedoi_ros.predictor import Predictor
 
@@ -53,7 +53,8 @@ class InteractionNode(LifecycleNode):
         self._frames: StampCache[Frame] = StampCache(1)
         self._depths: StampCache[np.ndarray] = StampCache(1)
         self._pending = PendingQueries(1)
-        self._intrinsics = None
+        self._camera_infos: StampCache[Intrinsics] = StampCache(1)
+        self._camera_info_arrived = threading.Condition(self._lock)
         self._active: np.ndarray | None = None  # tracking mode: the query set answered on every frame
         self._encoded_serial: int | None = None  # the frame the predictor holds an embedding of (worker thread only)
         self._outputs: dict[str, Any] = {}
@@ -76,6 +77,7 @@ class InteractionNode(LifecycleNode):
             return TransitionCallbackReturn.FAILURE
         self._frames = StampCache(int(s["frame_cache"]))
         self._depths = StampCache(int(s["frame_cache"]))
+        self._camera_infos = StampCache(int(s["frame_cache"]))
         self._pending = PendingQueries(int(s["pending_queries"]))
         qos = s.output_qos()
         kinds = {
@@ -187,8 +189,9 @@ class InteractionNode(LifecycleNode):
         except ValueError as exc:
             self._warn("camera_info message", exc)
             return
-        with self._lock:
-            self._intrinsics = intrinsics
+        with self._camera_info_arrived:
+            self._camera_infos.add(stamp_key(msg.header.stamp), intrinsics)
+            self._camera_info_arrived.notify_all()
 
     def _on_depth(self, msg: Image) -> None:
         self.stats.count("depth_in")
@@ -251,7 +254,7 @@ class InteractionNode(LifecycleNode):
         tolerance = float(self._live("stamp_tolerance"))
         with self._lock:
             depth = self._depths.find(job.frame.stamp, tolerance)
-            intrinsics = self._intrinsics
+        intrinsics = self._camera_info_for(job.frame, tolerance)
         if self._encoded_serial != job.frame.serial:  # a click on an encoded image reuses its embedding
             self._encoded_serial = None
             predictor.set_image(job.frame.rgb)
@@ -271,6 +274,25 @@ class InteractionNode(LifecycleNode):
         latency = time.monotonic() - job.received
         self.stats.record_latency(latency)
         self.stats.count("frames_processed" if job.tracking else "queries_answered")
+
+    def _camera_info_for(self, frame: Frame, tolerance: float) -> Intrinsics | None:
+        """The camera info with the frame's stamp, else the latest one (a camera whose infos are
+        not stamped like its images).
+
+        Camera info and image come on separate topics, in either order. If the latest info is
+        for another image size (a bag whose image size changes between frames), the frame's own
+        may still be on its way: wait for it, up to `query_timeout`, rather than skip the frame.
+        """
+        height, width = frame.rgb.shape[:2]
+        deadline = time.monotonic() + float(self._live("query_timeout"))
+        with self._camera_info_arrived:
+            while True:
+                own = self._camera_infos.find(frame.stamp, tolerance)
+                latest = self._camera_infos.latest()
+                left = deadline - time.monotonic()
+                if own is not None or latest is None or intrinsics_fit(latest, width, height) or left <= 0:
+                    return own if own is not None else latest
+                self._camera_info_arrived.wait(left)
 
     def _on_job_error(self, job: Job, exc: BaseException) -> None:
         if not self.context.ok():

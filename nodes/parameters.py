@@ -46,9 +46,9 @@ SPECS: tuple[Spec, ...] = (
     Spec("output_depth", 5, "QoS history depth of the outputs (reliable, so both kinds of subscriber match)", range=(1, 1000)),
     Spec("tracking", False, "keep the last query set active and answer it on every new frame; false answers each query once",
          read_only=False),
-    Spec("stamp_tolerance", 0.0, "seconds: a stamped query or a depth image matches a colour image this close in time (0: exact)",
+    Spec("stamp_tolerance", 0.0, "seconds: a stamped query, a depth image or a camera info matches a colour image this close in time (0: exact)",
          range=(0.0, 10.0), read_only=False),
-    Spec("query_timeout", 2.0, "seconds a stamped query waits for its image before it is dropped", range=(0.01, 3600.0), read_only=False),
+    Spec("query_timeout", 2.0, "seconds a stamped query waits for its image before it is dropped (and a frame for its own camera info when the latest is for another image size)", range=(0.01, 3600.0), read_only=False),
     Spec("frame_cache", 30, "recent colour frames kept for stamped queries", range=(1, 1000)),
     Spec("pending_queries", 16, "queries waiting for inference before the oldest is dropped", range=(1, 1000)),
     *(Spec(f"publish.{name}", name != "evaluation", f"publish ~/{name.replace('_', '/')}" + (" (per-query model-frame data for offline scoring)" if name == "evaluation" else ""))

@@ -26,8 +26,9 @@ def photo(photos):
 
 @pytest.mark.parametrize("precision", ["bf16", "fp16"])
 def test_low_precision_encoder_agrees_with_fp32(tiny_checkpoint, tiny_predictor, photo, precision):
-    """fp16 on the CPU exercises exactly the code CUDA runs (weights cast once; the residual
-    stream in bf16 with bf16, float32 with fp16, whose range it could overflow)."""
+    """fp16 on the CPU exercises the code CUDA runs (weights cast once; the residual stream in
+    bf16 with bf16, float32 with fp16, whose range it could overflow). Only the global attention
+    differs: the CPU folds it by quadrants, CUDA whole (both forms are tested in test_blocks)."""
     fast = Predictor.from_checkpoint(tiny_checkpoint, precision=precision)
     assert fast.precision == precision and "fast path" in fast.describe()
     encoder = fast.net.image_encoder

@@ -162,6 +162,36 @@ def test_stamped_queries_find_their_image():
         assert client.spin_until(lambda: diagnostic(client, "images encoded") == 2 and diagnostic(client, "queries answered") == 3, 10)
 
 
+def test_each_image_gets_the_camera_info_with_its_stamp_even_when_it_comes_later():
+    """Camera info and image are separate topics; a bag's image size can change between frames.
+    A frame whose own camera info is still on its way waits for it instead of being refused for
+    the previous frame's size."""
+    with running_node(query_timeout=10.0) as (node, client):
+        client.collect(String, OUT + "interactions")
+        images = client.publisher(Image, "/image")
+        infos = client.publisher(CameraInfo, "/camera_info")
+        points = client.publisher(PointStamped, "/query_point_stamped")
+        wait_ready(node, client, images)
+        first = camera_info()
+        first.header = header(1)
+        infos.publish(first)
+        assert client.spin_until(lambda: diagnostic(client, "camera infos in") == 1, 30)
+        images.publish(array_to_image(PHOTO, "rgb8", header(1), Image))
+        points.publish(PointStamped(header=header(1), point=Point(x=640.0, y=360.0)))
+        assert answered(client, 1)[0]["camera"]["fx"] == 900.0
+
+        square = np.ascontiguousarray(PHOTO[:512, :512])
+        images.publish(array_to_image(square, "rgb8", header(2), Image))
+        points.publish(PointStamped(header=header(2), point=Point(x=100.0, y=100.0)))
+        client.spin_for(1.0)  # the frame is taken in; its camera info has not come yet
+        assert len(interactions_for(client)) == 1
+        infos.publish(CameraInfo(header=header(2), width=512, height=512, k=[500.0, 0.0, 256.0, 0.0, 500.0, 256.0, 0.0, 0.0, 1.0]))
+        second = answered(client, 2)[1]
+        assert second["stamp"]["sec"] == 2
+        assert second["camera"] == {"fx": 500.0, "fy": 500.0, "cx": 256.0, "cy": 256.0, "source": "camera_info"}
+        assert "camera info is for" not in node.output()
+
+
 def test_bad_input_is_logged_and_skipped_and_the_node_keeps_serving():
     with running_node() as (node, client):
         client.collect(String, OUT + "interactions")

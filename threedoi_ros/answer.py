@@ -67,6 +67,12 @@ def answer_frame(
     return FrameAnswer(results, lifted, depth, camera, label_image(results), affordance_at_input(results, (height, width)), depth_note)
 
 
+def intrinsics_fit(intrinsics: Intrinsics, width: int, height: int) -> bool:
+    """The calibration is for this image size, or for one of the same aspect ratio (the image
+    is then a resized copy)."""
+    return intrinsics.size == (height, width) or abs(intrinsics.width / intrinsics.height - width / height) <= 0.01 * width / height
+
+
 def camera_for_image(intrinsics: Intrinsics | None, width: int, height: int) -> Intrinsics:
     """The intrinsics to use for a `width` x `height` image: the given ones (rescaled if the image is
     a resized copy of the calibrated one, same aspect ratio), else the authors' default."""
@@ -74,6 +80,6 @@ def camera_for_image(intrinsics: Intrinsics | None, width: int, height: int) -> 
         return Intrinsics.default(width, height)
     if intrinsics.size == (height, width):
         return intrinsics
-    if abs(intrinsics.width / intrinsics.height - width / height) > 0.01 * width / height:
+    if not intrinsics_fit(intrinsics, width, height):
         raise ValueError(f"camera info is for {intrinsics.width}x{intrinsics.height} images but the image is {width}x{height}")
     return intrinsics.scaled(width, height)
