@@ -55,6 +55,7 @@ class InteractionNode(LifecycleNode):
         self._pending = PendingQueries(1)
         self._camera_infos: StampCache[Intrinsics] = StampCache(1)
         self._camera_info_arrived = threading.Condition(self._lock)
+        self._releasing = False  # set while the worker is being stopped: no frame waits any longer
         self._active: np.ndarray | None = None  # tracking mode: the query set answered on every frame
         self._encoded_serial: int | None = None  # the frame the predictor holds an embedding of (worker thread only)
         self._outputs: dict[str, Any] = {}
@@ -129,7 +130,12 @@ class InteractionNode(LifecycleNode):
 
     def _release(self) -> None:
         if self.worker is not None:
+            with self._camera_info_arrived:
+                self._releasing = True
+                self._camera_info_arrived.notify_all()
             self.worker.stop()
+            with self._lock:
+                self._releasing = False
         for pub in self._outputs.values():
             self.destroy_lifecycle_publisher(pub)
         self._outputs, self.worker, self.predictor = {}, None, None
@@ -290,7 +296,7 @@ class InteractionNode(LifecycleNode):
                 own = self._camera_infos.find(frame.stamp, tolerance)
                 latest = self._camera_infos.latest()
                 left = deadline - time.monotonic()
-                if own is not None or latest is None or intrinsics_fit(latest, width, height) or left <= 0:
+                if own is not None or latest is None or intrinsics_fit(latest, width, height) or left <= 0 or self._releasing:
                     return own if own is not None else latest
                 self._camera_info_arrived.wait(left)
 

@@ -6,6 +6,7 @@ from __future__ import annotations
 import contextlib
 import json
 import re
+import time
 from collections.abc import Iterator
 
 import numpy as np
@@ -190,6 +191,17 @@ def test_each_image_gets_the_camera_info_with_its_stamp_even_when_it_comes_later
         assert second["stamp"]["sec"] == 2
         assert second["camera"] == {"fx": 500.0, "fy": 500.0, "cx": 256.0, "cy": 256.0, "source": "camera_info"}
         assert "camera info is for" not in node.output()
+
+        # A frame whose camera info never comes does not hold up a cleanup: its wait ends at once.
+        change = client.node.create_client(ChangeState, "/interaction_node/change_state")
+        assert client.spin_until(change.service_is_ready, 30)
+        images.publish(array_to_image(np.ascontiguousarray(PHOTO[:300, :512]), "rgb8", header(3), Image))
+        points.publish(PointStamped(header=header(3), point=Point(x=100.0, y=100.0)))
+        client.spin_for(1.0)
+        started = time.monotonic()
+        assert _transition(client, change, Transition.TRANSITION_DEACTIVATE) and _transition(client, change, Transition.TRANSITION_CLEANUP)
+        assert time.monotonic() - started < 5.0  # not the 10 s query_timeout
+        assert node.wait_for_output("camera info is for 512x512 images but the image is 512x300", 10), node.output()
 
 
 def test_bad_input_is_logged_and_skipped_and_the_node_keeps_serving():
