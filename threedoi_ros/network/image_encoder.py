@@ -302,14 +302,13 @@ class PatchEmbed(nn.Module):
 
     def __init__(self, patch: int, embed_dim: int) -> None:
         super().__init__()
-        self.patch = patch
         self.proj = nn.Conv2d(3, embed_dim, kernel_size=patch, stride=patch)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """The strided convolution as one matrix product over the patches laid out as rows: the
         same sums (fp32 differs by reordering only), 21 -> 3 ms in bf16 and 31 -> 17 ms in fp32."""
         batch, channels, height, width = x.shape
-        p = self.patch
+        p = self.proj.kernel_size[0]
         rows, cols = height // p, width // p
         patches = x.reshape(batch, channels, rows, p, cols, p).permute(0, 2, 4, 1, 3, 5).reshape(batch, rows, cols, channels * p * p)
         return linear(patches, self.proj.weight.flatten(1), self.proj.bias)
