@@ -79,8 +79,8 @@ def answered(client: Client, n: int, timeout: float = 60.0) -> list[dict]:
     return interactions_for(client)
 
 
-def camera_info(width: int = 1280, height: int = 720) -> CameraInfo:
-    return CameraInfo(header=header(0), width=width, height=height, k=[900.0, 0.0, 640.0, 0.0, 900.0, 360.0, 0.0, 0.0, 1.0])
+def camera_info(width: int = 1280, height: int = 720, sec: int = 0) -> CameraInfo:
+    return CameraInfo(header=header(sec), width=width, height=height, k=[900.0, 0.0, 640.0, 0.0, 900.0, 360.0, 0.0, 0.0, 1.0])
 
 
 def test_a_click_is_answered_on_every_output_topic():
@@ -173,9 +173,7 @@ def test_each_image_gets_the_camera_info_with_its_stamp_even_when_it_comes_later
         infos = client.publisher(CameraInfo, "/camera_info")
         points = client.publisher(PointStamped, "/query_point_stamped")
         wait_ready(node, client, images)
-        first = camera_info()
-        first.header = header(1)
-        infos.publish(first)
+        infos.publish(camera_info(sec=1))
         assert client.spin_until(lambda: diagnostic(client, "camera infos in") == 1, 30)
         images.publish(array_to_image(PHOTO, "rgb8", header(1), Image))
         points.publish(PointStamped(header=header(1), point=Point(x=640.0, y=360.0)))
