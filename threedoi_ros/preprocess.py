@@ -30,18 +30,21 @@ def validate_image(rgb: object, name: str = "rgb") -> np.ndarray:
 
 
 def image_to_input(rgb: np.ndarray, device: torch.device) -> torch.Tensor:
-    """HxWx3 uint8 RGB -> (1, 3, 1024, 1024) float32: normalise, resize to 768x1024, pad bottom.
+    """HxWx3 uint8 RGB -> (1, 3, 1024, 1024) float32: resize to 768x1024, normalise, pad bottom.
 
-    Normalising before resizing and plain bilinear (half-pixel centres, no antialiasing) is what the
-    authors' evaluation did; an image already 1024x768 is not resampled.
+    Plain bilinear (half-pixel centres, no antialiasing), as in the authors' evaluation. They
+    normalised before resizing; resizing first gives the same values up to float rounding (the
+    bilinear weights sum to one) and normalises 0.8 rather than 2 million pixels of a 1080p
+    image (17 -> 6 ms here). An image already 1024x768 is not resampled.
     """
-    x = torch.from_numpy(np.ascontiguousarray(rgb)).to(device).permute(2, 0, 1).float().div(255.0)
-    mean = torch.tensor(IMAGENET_MEAN, device=device)[:, None, None]
-    std = torch.tensor(IMAGENET_STD, device=device)[:, None, None]
-    x = ((x - mean) / std).unsqueeze(0)
+    x = torch.from_numpy(np.ascontiguousarray(rgb)).to(device).permute(2, 0, 1).unsqueeze(0).float()
     if x.shape[-2:] != (MODEL_HEIGHT, MODEL_WIDTH):
         x = F.interpolate(x, size=(MODEL_HEIGHT, MODEL_WIDTH), mode="bilinear", align_corners=False)
-    return F.pad(x, (0, 0, 0, MODEL_WIDTH - MODEL_HEIGHT))
+    mean = torch.tensor(IMAGENET_MEAN, device=device)[:, None, None] * 255.0
+    std = torch.tensor(IMAGENET_STD, device=device)[:, None, None] * 255.0
+    out = x.new_zeros((1, 3, MODEL_WIDTH, MODEL_WIDTH))
+    torch.sub(x, mean, out=out[..., :MODEL_HEIGHT, :]).div_(std)
+    return out
 
 
 def validate_points(points: object, image_size: tuple[int, int], name: str = "points") -> np.ndarray:
