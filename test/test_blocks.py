@@ -11,7 +11,7 @@ import torch
 
 import reference as ref
 from threedoi_ros.axis import decode_axis, encode_axis
-from threedoi_ros.network.image_encoder import PatchEmbed, biased_attention, folded_attention, masked_attention, relative_position_table, window_partition, window_unpartition
+from threedoi_ros.network.image_encoder import PatchEmbed, biased_attention, folded_attention, masked_attention, rel_pos_terms, window_partition, window_unpartition
 from threedoi_ros.network.prompt_encoder import PromptEncoder
 from threedoi_ros.postprocess import box_from_mask, low_res_to_model_frame, resize_maps
 from threedoi_ros.preprocess import image_to_input, points_to_model
@@ -54,13 +54,25 @@ def test_dense_positional_encoding_uses_cell_centres():
         assert pe[129, row, col].item() == pytest.approx(math.cos(2 * math.pi * v), abs=1e-5)
 
 
-def test_relative_position_table_indexes_offsets():
-    rel = torch.arange(27, dtype=torch.float32)[:, None].repeat(1, 4)  # row i holds value i
-    table = relative_position_table(14, rel)
-    assert table.shape == (14, 14, 4)
-    assert table[0, 0, 0] == 13 and table[13, 0, 0] == 26 and table[0, 13, 0] == 0 and table[5, 7, 0] == 11
-    with pytest.raises(ValueError, match="27 rows, expected 127"):
-        relative_position_table(64, rel)
+@pytest.mark.parametrize("batch, size", [(2, (5, 7)), (1, (14, 14))])
+def test_rel_pos_terms_dot_each_query_with_its_offsets_row(batch, size):
+    """rel_h[i, r] = q_i . R_h[row(i) - r + h - 1] and rel_w[i, c] = q_i . R_w[col(i) - c + w - 1],
+    written out query by query, for a strided q like the projection's."""
+    h, w = size
+    torch.manual_seed(0)
+    qkv = torch.randn(batch, h * w, 3, 2, 8, dtype=torch.float64)
+    q = qkv.permute(2, 0, 3, 1, 4)[0]  # (B, heads, h*w, C) as the encoder's view
+    table_h, table_w = torch.randn(2 * h - 1, 8, dtype=torch.float64), torch.randn(2 * w - 1, 8, dtype=torch.float64)
+    rel_h, rel_w = rel_pos_terms(q, table_h, table_w, size)
+    assert rel_h.shape == (batch, 2, h, w, h) and rel_w.shape == (batch, 2, h, w, w)
+    for i in range(h * w):
+        row, col = divmod(i, w)
+        expected_h = q[:, :, i] @ table_h[row - torch.arange(h) + h - 1].T
+        expected_w = q[:, :, i] @ table_w[col - torch.arange(w) + w - 1].T
+        torch.testing.assert_close(rel_h[:, :, row, col], expected_h, rtol=1e-12, atol=1e-12)
+        torch.testing.assert_close(rel_w[:, :, row, col], expected_w, rtol=1e-12, atol=1e-12)
+    with pytest.raises(ValueError, match=f"rel_pos_w has {2 * w - 3} rows, expected {2 * w - 1}"):
+        rel_pos_terms(q, table_h, table_w[:-2], size)
 
 
 def test_window_partition_pads_with_zeros_and_round_trips():
@@ -268,16 +280,16 @@ def test_every_form_of_biased_attention_equals_the_explicit_softmax(batch, grid)
     torch.manual_seed(0)
     length = grid * grid
     q, k, v = (torch.randn(batch, 3, length, 16, dtype=torch.float64) for _ in range(3))
-    rel_h, rel_w = torch.randn(batch, 3, length, grid, dtype=torch.float64), torch.randn(batch, 3, length, grid, dtype=torch.float64)
+    rel_h, rel_w = (torch.randn(batch, 3, grid, grid, grid, dtype=torch.float64) for _ in range(2))
     rows, cols = torch.arange(length) // grid, torch.arange(length) % grid
-    bias = rel_h[..., rows] + rel_w[..., cols]
+    bias = rel_h.flatten(2, 3)[..., rows] + rel_w.flatten(2, 3)[..., cols]
     expected = torch.softmax(q @ k.transpose(-1, -2) / 4.0 + bias, dim=-1) @ v
     torch.testing.assert_close(masked_attention(q, k, v, rel_h, rel_w), expected, rtol=1e-10, atol=1e-10)
     torch.testing.assert_close(folded_attention(q, k, v, rel_h, rel_w), expected, rtol=1e-10, atol=1e-10)
     torch.testing.assert_close(folded_attention(q, k, v, rel_h, rel_w, quadrants=True), expected, rtol=1e-10, atol=1e-10)
     # bf16 builds the mask as a product with the one-hot position code instead of a broadcast sum
     low = [x.bfloat16() for x in (q, k, v, rel_h, rel_w)]
-    bias = low[3].double()[..., rows] + low[4].double()[..., cols]
+    bias = low[3].double().flatten(2, 3)[..., rows] + low[4].double().flatten(2, 3)[..., cols]
     expected = torch.softmax(low[0].double() @ low[1].double().transpose(-1, -2) / 4.0 + bias, dim=-1) @ low[2].double()
     for form in (masked_attention, folded_attention, functools.partial(folded_attention, quadrants=True)):
         torch.testing.assert_close(form(*low).double(), expected, rtol=0.0, atol=0.05)
@@ -296,11 +308,11 @@ def test_fast_global_attention_folds_by_quadrants_where_the_grid_halves(monkeypa
     torch.manual_seed(1)
     length = grid * grid
     q, k, v = (torch.randn(1, 2, length, 16).bfloat16() for _ in range(3))
-    rel_h, rel_w = torch.randn(1, 2, length, grid).bfloat16(), torch.randn(1, 2, length, grid).bfloat16()
+    rel_h, rel_w = (torch.randn(1, 2, grid, grid, grid).bfloat16() for _ in range(2))
     got = biased_attention(q, k, v, rel_h, rel_w)
     assert calls == [length // 4] * kernel_calls  # each call sees one quadrant's keys
     rows, cols = torch.arange(length) // grid, torch.arange(length) % grid
-    bias = rel_h.double()[..., rows] + rel_w.double()[..., cols]
+    bias = rel_h.double().flatten(2, 3)[..., rows] + rel_w.double().flatten(2, 3)[..., cols]
     expected = torch.softmax(q.double() @ k.double().transpose(-1, -2) / 4.0 + bias, dim=-1) @ v.double()
     torch.testing.assert_close(got.double(), expected, rtol=0.0, atol=0.05)
     if kernel_calls:

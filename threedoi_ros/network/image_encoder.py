@@ -16,38 +16,44 @@ from .config import EncoderConfig
 from .layers import LayerNorm2d, MLPBlock, linear
 
 
-def relative_position_table(size: int, rel_pos: torch.Tensor) -> torch.Tensor:
-    """(size, size, C) table of embeddings for every query/key offset along one axis.
+def offset_tables(size: tuple[int, int], rel_pos_h: torch.Tensor, rel_pos_w: torch.Tensor) -> torch.Tensor:
+    """The two position tables stacked, each with its rows in reverse order of offset.
 
-    Entry [i, j] is rel_pos[i - j + size - 1]; the checkpoint stores 2 * size - 1 rows, one per
-    offset, so no interpolation is needed at the model's fixed input size.
+    The checkpoint stores 2 * size - 1 rows per axis, row o + size - 1 for the offset o = query
+    minus key (no interpolation at the model's fixed input size); reversed, a query's offsets to
+    the keys 0, 1, ... of its axis are consecutive rows.
     """
-    if rel_pos.shape[0] != 2 * size - 1:
-        raise ValueError(f"relative position table has {rel_pos.shape[0]} rows, expected {2 * size - 1}")
-    coords = torch.arange(size, device=rel_pos.device)
-    return rel_pos[coords[:, None] - coords[None, :] + (size - 1)]
+    for axis, n, table in (("h", size[0], rel_pos_h), ("w", size[1], rel_pos_w)):
+        if table.shape[0] != 2 * n - 1:
+            raise ValueError(f"relative position table rel_pos_{axis} has {table.shape[0]} rows, expected {2 * n - 1}")
+    return torch.cat([rel_pos_h.flip(0), rel_pos_w.flip(0)])
 
 
 def rel_pos_terms(
     q: torch.Tensor, rel_pos_h: torch.Tensor, rel_pos_w: torch.Tensor, size: tuple[int, int]
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """The two factors of the decomposed relative-position bias (MViTv2/SAM).
+    """The two factors of the decomposed relative-position bias (MViTv2/SAM), per query on its grid.
 
-    For queries q (..., h*w, C), unscaled, returns rel_h (..., h*w, h) and rel_w (..., h*w, w) with
-    bias[i, j] = rel_h[i, row(j)] + rel_w[i, col(j)]: q_i . R_h[row(i) - row(j)] + q_i . R_w[col(i) - col(j)].
+    For queries q (B, heads, h*w, C), unscaled, returns rel_h (B, heads, h, w, h) and rel_w
+    (B, heads, h, w, w) with bias[i, j] = rel_h[i, row(j)] + rel_w[i, col(j)], that is
+    q_i . R_h[row(i) - row(j)] + q_i . R_w[col(i) - col(j)].
+
+    Both are strided views of one product of q with every table row (`offset_tables`): query i
+    reads the run of rows that starts at its own row (column), so no per-offset table is expanded
+    and q is not permuted. For a windowed bf16 block this builds the mask about 1 ms sooner (3.9
+    against 4.9 ms, paired runs); for a global one it costs the same.
     """
     h, w = size
-    lead, channels = q.shape[:-2], q.shape[-1]
-    grid = q.reshape(-1, h, w, channels)
-    n = grid.shape[0]
-    table_h = relative_position_table(h, rel_pos_h).to(q.dtype).transpose(1, 2)
-    table_w = relative_position_table(w, rel_pos_w).to(q.dtype).transpose(1, 2)
-    # Batched over the query's row (column), as explicit matrix products: einsum plans badly
-    # for q as a strided view of the qkv projection (it expanded the table per head).
-    by_row = torch.bmm(grid.permute(1, 0, 2, 3).reshape(h, n * w, channels), table_h)
-    by_col = torch.bmm(grid.permute(2, 0, 1, 3).reshape(w, n * h, channels), table_w)
-    rel_h = by_row.view(h, n, w, h).permute(1, 0, 2, 3).reshape(*lead, h * w, h)
-    rel_w = by_col.view(w, n, h, w).permute(1, 2, 0, 3).reshape(*lead, h * w, w)
+    batch, heads, length, channels = q.shape
+    tables = offset_tables(size, rel_pos_h, rel_pos_w).to(q.dtype)
+    width = tables.shape[0]
+    # q head by head (a view of the qkv projection's output) against both tables in one product:
+    # products[head, b * length + i, o] = q_i . tables[o]
+    products = torch.bmm(q.transpose(0, 1).reshape(heads, batch * length, channels), tables.T.expand(heads, -1, -1))
+    per_batch, per_head = length * width, batch * length * width
+    # rel_h[.., r, c, r'] = products[.., r * w + c, (h - 1 - r) + r']: one row further, one offset back
+    rel_h = products.as_strided((batch, heads, h, w, h), (per_batch, per_head, w * width - 1, width, 1), h - 1)
+    rel_w = products.as_strided((batch, heads, h, w, w), (per_batch, per_head, w * width, width - 1, 1), 2 * h - 1 + w - 1)
     return rel_h, rel_w
 
 
@@ -76,34 +82,36 @@ FOLD_MIN_LENGTH = 1024
 
 
 def masked_attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, rel_h: torch.Tensor, rel_w: torch.Tensor) -> torch.Tensor:
-    """The bias as an additive mask; for long sequences built one chunk of query rows at a time
-    into one buffer. A window's mask is small, and its single call's token-major output is
-    returned as it is (copying it cost 0.6 ms per block)."""
-    h, w = rel_h.shape[-1], rel_w.shape[-1]
-    length = q.shape[-2]
+    """The bias as an additive mask; for long sequences built a chunk of grid rows at a time into
+    one buffer. A window's mask is small, and its single call's token-major output is returned as
+    it is (copying it cost 0.6 ms per block)."""
+    h, w = rel_h.shape[-3], rel_h.shape[-2]
     code = None if q.dtype == torch.float32 else position_code(h, w, q.dtype, q.device)
-    if length <= QUERY_CHUNK:
+    if q.shape[-2] <= QUERY_CHUNK:
         return F.scaled_dot_product_attention(q, k, v, attn_mask=_bias(rel_h, rel_w, code))
     out = torch.empty_like(q)
-    buffer = q.new_empty((*rel_h.shape[:-2], QUERY_CHUNK, h, w)) if code is None else None
-    for start in range(0, length, QUERY_CHUNK):
-        rows = slice(start, min(start + QUERY_CHUNK, length))
-        into = buffer[..., : rows.stop - rows.start, :, :] if buffer is not None else None
-        bias = _bias(rel_h[..., rows, :], rel_w[..., rows, :], code, into)
-        out[..., rows, :] = F.scaled_dot_product_attention(q[..., rows, :], k, v, attn_mask=bias)
+    chunk = max(1, QUERY_CHUNK // w)
+    buffer = q.new_empty((*rel_h.shape[:-3], chunk, w, h, w)) if code is None else None
+    for top in range(0, h, chunk):
+        rows = slice(top, min(top + chunk, h))
+        into = buffer[..., : rows.stop - rows.start, :, :, :] if buffer is not None else None
+        bias = _bias(rel_h[..., rows, :, :], rel_w[..., rows, :, :], code, into)
+        queries = slice(rows.start * w, rows.stop * w)
+        out[..., queries, :] = F.scaled_dot_product_attention(q[..., queries, :], k, v, attn_mask=bias)
     return out
 
 
 def _bias(rel_h: torch.Tensor, rel_w: torch.Tensor, code: torch.Tensor | None, out: torch.Tensor | None = None) -> torch.Tensor:
-    """bias[i, j] = rel_h[i, row(j)] + rel_w[i, col(j)] as an (..., queries, h * w) mask.
+    """bias[i, j] = rel_h[i, row(j)] + rel_w[i, col(j)] as an (..., queries, h * w) mask, from the
+    factors on the queries' grid (`rel_pos_terms`).
 
     In float32 a broadcast sum (into `out` when given); in bf16/fp16 that broadcast is ten times
     slower than the same sum as a product with the keys' one-hot position `code`, which gives
     identical bits (each entry adds exactly two terms) on the matrix units.
     """
     if code is not None:
-        return torch.cat([rel_h, rel_w], dim=-1) @ code.T
-    return torch.add(rel_h[..., :, None], rel_w[..., None, :], out=out).flatten(-2)
+        return torch.cat([rel_h, rel_w], dim=-1).flatten(-3, -2) @ code.T
+    return torch.add(rel_h[..., :, None], rel_w[..., None, :], out=out).flatten(-2).flatten(-3, -2)
 
 
 @functools.lru_cache(maxsize=8)
@@ -142,15 +150,16 @@ def folded_attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, rel_h: t
     # Each part written once into place (concatenating and padding cost 9 against 6 ms a block).
     q_folded = q.new_empty((*lead, q.shape[-2], width))
     torch.mul(q, dim**-0.5, out=q_folded[..., :dim])
+    q_grid = q_folded.unflatten(-2, (h, w))
     k_grid, v_grid = k.unflatten(-2, (h, w)), v.unflatten(-2, (h, w))
     k_folded = k.new_empty((*lead, rows, cols, width))
     k_folded[..., dim:] = position_code(rows, cols, q.dtype, q.device).view(rows, cols, -1)
     v_padded = v.new_zeros((*lead, rows, cols, width))
     parts = []
     for top in range(0, h, rows):
-        q_folded[..., dim : dim + rows] = rel_h[..., top : top + rows]
+        q_grid[..., dim : dim + rows] = rel_h[..., top : top + rows]
         for left in range(0, w, cols):
-            q_folded[..., dim + rows :] = rel_w[..., left : left + cols]
+            q_grid[..., dim + rows :] = rel_w[..., left : left + cols]
             k_folded[..., :dim] = k_grid[..., top : top + rows, left : left + cols, :]
             v_padded[..., :dim] = v_grid[..., top : top + rows, left : left + cols, :]
             keys, values = k_folded.flatten(-3, -2), v_padded.flatten(-3, -2)
