@@ -148,6 +148,10 @@ def test_label_image_resolves_overlaps_by_logit(answered):
     np.testing.assert_array_equal(labels == 0, ~inside)
     np.testing.assert_array_equal(labels[inside], np.argmax(logits, axis=0)[inside] + 1)
     np.testing.assert_array_equal(label_image(answered.results[:1]), np.where(answered.results[0].mask, 1, 0))
+    first = answered.results[0]
+    np.testing.assert_array_equal(label_image([first, first]), np.where(first.mask, 1, 0))  # a tie: the first query wins
+    with pytest.raises(ValueError, match="at least one query"):
+        label_image([])
 
 
 def test_interactions_json_document(answered):
