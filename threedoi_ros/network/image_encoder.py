@@ -19,9 +19,9 @@ from .layers import LayerNorm2d, MLPBlock, linear
 def offset_tables(size: tuple[int, int], rel_pos_h: torch.Tensor, rel_pos_w: torch.Tensor) -> torch.Tensor:
     """The two position tables stacked, each with its rows in reverse order of offset.
 
-    The checkpoint stores 2 * size - 1 rows per axis, row o + size - 1 for the offset o = query
-    minus key (no interpolation at the model's fixed input size); reversed, a query's offsets to
-    the keys 0, 1, ... of its axis are consecutive rows.
+    For an axis of n positions the checkpoint stores 2n - 1 rows, row o + n - 1 for the offset
+    o = query minus key (no interpolation at the model's fixed input size); reversed, a query's
+    offsets to the keys 0, 1, ... of its axis are consecutive rows.
     """
     for axis, n, table in (("h", size[0], rel_pos_h), ("w", size[1], rel_pos_w)):
         if table.shape[0] != 2 * n - 1:
