@@ -11,7 +11,7 @@ import torch
 
 import reference as ref
 from threedoi_ros.axis import decode_axis, encode_axis
-from threedoi_ros.network.image_encoder import PatchEmbed, biased_attention, folded_attention, masked_attention, rel_pos_terms, window_partition, window_unpartition
+from threedoi_ros.network.image_encoder import PatchEmbed, biased_attention, folded_attention, masked_attention, rel_pos_terms, spare_keys, window_partition, window_unpartition
 from threedoi_ros.network.prompt_encoder import PromptEncoder
 from threedoi_ros.postprocess import box_from_mask, low_res_to_model_frame, resize_maps
 from threedoi_ros.preprocess import image_to_input, points_to_model
@@ -78,26 +78,31 @@ def test_rel_pos_terms_dot_each_query_with_its_offsets_row(batch, size):
 def test_window_partition_pads_with_zeros_and_round_trips():
     x = torch.randn(1, 64, 64, 3)
     windows, padded = window_partition(x, 14)
-    assert padded == (70, 70) and windows.shape == (25, 14, 14, 3)
-    assert torch.all(windows[4, :, 8:] == 0)  # last window of the first row: columns 64..69 are padding
-    assert torch.all(windows[20, 8:] == 0)
+    assert padded == (70, 70) and windows.shape == (25, 196, 3)
+    grid = windows.view(25, 14, 14, 3)
+    assert torch.all(grid[4, :, 8:] == 0)  # last window of the first row: columns 64..69 are padding
+    assert torch.all(grid[20, 8:] == 0)
     assert torch.equal(window_unpartition(windows, 14, padded, (64, 64)), x)
 
 
 @pytest.mark.parametrize("batch, h, w, window", [(2, 28, 28, 14), (1, 30, 17, 7), (3, 5, 9, 4), (1, 13, 13, 14)])
 def test_window_partition_matches_padding_then_permuting(batch, h, w, window):
     """Against the plain recipe (pad the grid with the fill, cut it into windows), for grids that
-    divide evenly, leave a partial last window, or fit in a single one."""
+    divide evenly, leave a partial last window, or fit in a single one; spare rows after each
+    window are zeros."""
     x, fill = torch.randn(batch, h, w, 5), torch.randn(5)
     hp, wp = -(-h // window) * window, -(-w // window) * window
     grid = fill.expand(batch, hp, wp, 5).clone()
     grid[:, :h, :w] = x
-    expected = grid.view(batch, hp // window, window, wp // window, window, 5).permute(0, 1, 3, 2, 4, 5).reshape(-1, window, window, 5)
+    expected = grid.view(batch, hp // window, window, wp // window, window, 5).permute(0, 1, 3, 2, 4, 5).reshape(-1, window * window, 5)
     windows, padded = window_partition(x, window, fill=fill)
     assert padded == (hp, wp)
     assert torch.equal(windows, expected)
     back = window_unpartition(windows, window, padded, (h, w))
     assert back.is_contiguous() and torch.equal(back, x)
+    with_spare, _ = window_partition(x, window, fill=fill, spare=3)
+    assert with_spare.shape == (expected.shape[0], window * window + 3, 5)
+    assert torch.equal(with_spare[:, : window * window], expected) and torch.all(with_spare[:, window * window :] == 0)
 
 
 @pytest.mark.parametrize(
@@ -293,6 +298,26 @@ def test_every_form_of_biased_attention_equals_the_explicit_softmax(batch, grid)
     expected = torch.softmax(low[0].double() @ low[1].double().transpose(-1, -2) / 4.0 + bias, dim=-1) @ low[2].double()
     for form in (masked_attention, folded_attention, functools.partial(folded_attention, quadrants=True)):
         torch.testing.assert_close(form(*low).double(), expected, rtol=0.0, atol=0.05)
+
+
+@pytest.mark.parametrize("grid", [14, 40], ids=["one call", "chunks of query rows"])
+def test_masked_attention_gives_spare_keys_no_weight(grid):
+    """Keys after the grid's (`spare_keys`), however large, change nothing: float64 equals the
+    softmax over the grid's keys, and bf16 its own result without them."""
+    torch.manual_seed(2)
+    length, spare = grid * grid, spare_keys(grid * grid) or 16
+    q = torch.randn(2, 3, length, 16, dtype=torch.float64)
+    k, v = (torch.randn(2, 3, length + spare, 16, dtype=torch.float64) * 10 for _ in range(2))
+    rel_h, rel_w = (torch.randn(2, 3, grid, grid, grid, dtype=torch.float64) for _ in range(2))
+    expected = masked_attention(q, k[..., :length, :], v[..., :length, :], rel_h, rel_w)
+    torch.testing.assert_close(masked_attention(q, k, v, rel_h, rel_w), expected, rtol=1e-10, atol=1e-10)
+    low = [x.bfloat16() for x in (q, k, v, rel_h, rel_w)]
+    without = masked_attention(low[0], low[1][..., :length, :], low[2][..., :length, :], *low[3:])
+    torch.testing.assert_close(masked_attention(*low).double(), without.double(), rtol=0.01, atol=0.01)  # a rounding apart
+
+
+def test_spare_keys_round_windows_up_to_a_multiple_of_16():
+    assert [spare_keys(n) for n in (196, 192, 49, 1)] == [12, 0, 15, 15]
 
 
 @pytest.mark.parametrize("grid, kernel_calls", [(40, 4), (39, 0)], ids=["even", "odd"])

@@ -83,35 +83,57 @@ FOLD_MIN_LENGTH = 1024
 
 def masked_attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, rel_h: torch.Tensor, rel_w: torch.Tensor) -> torch.Tensor:
     """The bias as an additive mask; for long sequences built a chunk of grid rows at a time into
-    one buffer. A window's mask is small, and its single call's token-major output is returned as
-    it is (copying it cost 0.6 ms per block)."""
+    one buffer. Keys after the grid's h * w (`spare_keys`) are masked out. A window's mask is
+    small, and its single call's token-major output is returned as it is (copying it cost 0.6 ms
+    per block)."""
     h, w = rel_h.shape[-3], rel_h.shape[-2]
-    code = None if q.dtype == torch.float32 else position_code(h, w, q.dtype, q.device)
+    spare = k.shape[-2] - h * w
+    code = None if q.dtype == torch.float32 else mask_code(h, w, spare, q.dtype, q.device)
     if q.shape[-2] <= QUERY_CHUNK:
-        return F.scaled_dot_product_attention(q, k, v, attn_mask=_bias(rel_h, rel_w, code))
+        return F.scaled_dot_product_attention(q, k, v, attn_mask=_bias(rel_h, rel_w, code, spare))
     out = torch.empty_like(q)
     chunk = max(1, QUERY_CHUNK // w)
-    buffer = q.new_empty((*rel_h.shape[:-3], chunk, w, h, w)) if code is None else None
+    buffer = _mask_buffer(rel_h, chunk, spare) if code is None else None
     for top in range(0, h, chunk):
         rows = slice(top, min(top + chunk, h))
-        into = buffer[..., : rows.stop - rows.start, :, :, :] if buffer is not None else None
-        bias = _bias(rel_h[..., rows, :, :], rel_w[..., rows, :, :], code, into)
+        into = buffer[..., : rows.stop - rows.start, :, :] if buffer is not None else None
+        bias = _bias(rel_h[..., rows, :, :], rel_w[..., rows, :, :], code, spare, into)
         queries = slice(rows.start * w, rows.stop * w)
         out[..., queries, :] = F.scaled_dot_product_attention(q[..., queries, :], k, v, attn_mask=bias)
     return out
 
 
-def _bias(rel_h: torch.Tensor, rel_w: torch.Tensor, code: torch.Tensor | None, out: torch.Tensor | None = None) -> torch.Tensor:
-    """bias[i, j] = rel_h[i, row(j)] + rel_w[i, col(j)] as an (..., queries, h * w) mask, from the
-    factors on the queries' grid (`rel_pos_terms`).
+def spare_keys(tokens: int) -> int:
+    """Keys to append to a window of `tokens` so that their number is a multiple of 16: the CPU
+    kernel runs such lengths faster (196 -> 208 keys per 14x14 window: 9.7 against 8.0 ms per
+    bf16 block, 26.1 against 24.4 ms per float32 one). Zeros, and masked out."""
+    return -tokens % 16
+
+
+def _mask_buffer(rel_h: torch.Tensor, rows: int, spare: int) -> torch.Tensor:
+    """(..., rows, w, h * w + spare) for the float32 mask of `rows` grid rows of queries, its
+    spare keys' columns already -inf."""
+    h, w = rel_h.shape[-1], rel_h.shape[-2]
+    buffer = rel_h.new_empty((*rel_h.shape[:-3], rows, w, h * w + spare))
+    buffer[..., h * w :] = float("-inf")
+    return buffer
+
+
+def _bias(rel_h: torch.Tensor, rel_w: torch.Tensor, code: torch.Tensor | None, spare: int, out: torch.Tensor | None = None) -> torch.Tensor:
+    """bias[i, j] = rel_h[i, row(j)] + rel_w[i, col(j)] as an (..., queries, h * w + spare) mask,
+    from the factors on the queries' grid (`rel_pos_terms`), -inf for the spare keys.
 
     In float32 a broadcast sum (into `out` when given); in bf16/fp16 that broadcast is ten times
-    slower than the same sum as a product with the keys' one-hot position `code`, which gives
-    identical bits (each entry adds exactly two terms) on the matrix units.
+    slower than the same sum as a product with the keys' `mask_code`, which gives identical bits
+    (each entry adds exactly two terms, or -inf) on the matrix units.
     """
+    h, w = rel_h.shape[-1], rel_w.shape[-1]
     if code is not None:
-        return torch.cat([rel_h, rel_w], dim=-1).flatten(-3, -2) @ code.T
-    return torch.add(rel_h[..., :, None], rel_w[..., None, :], out=out).flatten(-2).flatten(-3, -2)
+        selector = rel_h.new_tensor(_SELECTOR).expand(*rel_h.shape[:-1], len(_SELECTOR))
+        return torch.cat([rel_h, rel_w, selector], dim=-1).flatten(-3, -2) @ code.T
+    out = _mask_buffer(rel_h, rel_h.shape[-3], spare) if out is None else out
+    torch.add(rel_h[..., :, None], rel_w[..., None, :], out=out[..., : h * w].unflatten(-1, (h, w)))
+    return out.flatten(-3, -2)
 
 
 @functools.lru_cache(maxsize=8)
@@ -123,6 +145,23 @@ def position_code(h: int, w: int, dtype: torch.dtype, device: torch.device) -> t
     with torch.inference_mode(False):
         token = torch.arange(h * w, device=device)
         return torch.cat([F.one_hot(token // w, h), F.one_hot(token % w, w)], dim=-1).to(dtype)
+
+
+# What each query's terms are followed by in the mask product: 1 against the keys' spare column,
+# then zeros to a multiple of 4 columns (28 + 4 = 32 for a 14x14 window, a whole tile of the
+# matrix units; 28 columns ran 15% slower).
+_SELECTOR = (1.0, 0.0, 0.0, 0.0)
+
+
+@functools.lru_cache(maxsize=8)
+def mask_code(h: int, w: int, spare: int, dtype: torch.dtype, device: torch.device) -> torch.Tensor:
+    """(h * w + spare, h + w + 4): `position_code` for the grid's keys, then for `spare` keys after
+    them a row that is -inf in the column the `_SELECTOR` picks; zeros elsewhere."""
+    with torch.inference_mode(False):
+        code = torch.zeros((h * w + spare, h + w + len(_SELECTOR)), dtype=dtype, device=device)
+        code[: h * w, : h + w] = position_code(h, w, dtype, device)
+        code[h * w :, h + w] = float("-inf")
+        return code
 
 
 # The CPU fused kernel called directly, for the log-sum-exp it returns beside the output.
@@ -215,23 +254,27 @@ class Attention(nn.Module):
     def forward(self, x: torch.Tensor, residual: torch.Tensor | None = None) -> torch.Tensor:
         """Normalised tokens (B, H, W, C) -> attention output (B, H, W, C), plus `residual` when
         given, computed in the dtype of the weights (see `set_compute_dtype`)."""
-        h, w = x.shape[1], x.shape[2]
+        batch, h, w, _ = x.shape
         qkv = linear(x, self.qkv.weight, self.qkv.bias)
         if self.window:
             # The padded tokens are zeros, so their q, k, v are the qkv bias: fill them in
             # directly rather than running the projection on them.
-            qkv, padded = window_partition(qkv, self.window, fill=self.qkv.bias)
-        out = self._attend(qkv)
-        if self.window:
-            out = window_unpartition(out, self.window, padded, (h, w))
+            grid = (self.window, self.window)
+            qkv, padded = window_partition(qkv, self.window, fill=self.qkv.bias, spare=spare_keys(self.window**2))
+            out = window_unpartition(self._attend(qkv, grid), self.window, padded, (h, w))
+        else:
+            out = self._attend(qkv.flatten(1, 2), (h, w)).view(batch, h, w, -1)
         return linear(out, self.proj.weight, self.proj.bias, residual=residual)
 
-    def _attend(self, qkv: torch.Tensor) -> torch.Tensor:
-        batch, gh, gw, _ = qkv.shape
-        q, k, v = qkv.reshape(batch, gh * gw, 3, self.num_heads, -1).permute(2, 0, 3, 1, 4).unbind(0)
-        rel_h, rel_w = rel_pos_terms(q, self.rel_pos_h, self.rel_pos_w, (gh, gw))
+    def _attend(self, qkv: torch.Tensor, grid: tuple[int, int]) -> torch.Tensor:
+        """(B, tokens, 3C) projections of a grid's tokens, then of any spare keys -> (B, grid
+        tokens, C)."""
+        batch, tokens, _ = qkv.shape
+        q, k, v = qkv.view(batch, tokens, 3, self.num_heads, -1).permute(2, 0, 3, 1, 4).unbind(0)
+        q = q[..., : grid[0] * grid[1], :]
+        rel_h, rel_w = rel_pos_terms(q, self.rel_pos_h, self.rel_pos_w, grid)
         out = biased_attention(q, k, v, rel_h, rel_w)
-        return out.transpose(1, 2).reshape(batch, gh, gw, -1)
+        return out.transpose(1, 2).reshape(batch, q.shape[-2], -1)
 
 
 def _pieces(size: int, window: int) -> list[tuple[slice, slice, int]]:
@@ -247,8 +290,8 @@ def _pieces(size: int, window: int) -> list[tuple[slice, slice, int]]:
 
 
 def _window_grid(windows: torch.Tensor, batch: int, blocks: tuple[int, int], window: int) -> torch.Tensor:
-    """(B * n_windows, window, window, C) as a (B, rows of windows, window, cols of windows,
-    window, C) view: the padded grid, indexable piece by piece without copying."""
+    """(B * n_windows, window * window, C) windows as a (B, rows of windows, window, cols of
+    windows, window, C) view: the padded grid, indexable piece by piece without copying."""
     return windows.view(batch, blocks[0], blocks[1], window, window, -1).permute(0, 1, 3, 2, 4, 5)
 
 
@@ -264,18 +307,20 @@ def _matching_pieces(x: torch.Tensor, grid: torch.Tensor, size: tuple[int, int],
     return pairs
 
 
-def window_partition(x: torch.Tensor, window: int, fill: torch.Tensor | None = None) -> tuple[torch.Tensor, tuple[int, int]]:
-    """Split (B, H, W, C) into (B * n_windows, window, window, C), padding H and W up to a
-    multiple of `window` with zeros or the per-channel `fill`. The padded tokens are attended
-    to, exactly as in the released model.
+def window_partition(x: torch.Tensor, window: int, fill: torch.Tensor | None = None, spare: int = 0) -> tuple[torch.Tensor, tuple[int, int]]:
+    """Split (B, H, W, C) into windows of tokens, (B * n_windows, window * window + spare, C):
+    each window's tokens in row-major order, then `spare` zero rows (see `spare_keys`). H and W
+    are padded up to a multiple of `window` with zeros or the per-channel `fill`; the padded
+    tokens are attended to, exactly as in the released model.
 
     Each token is written once, straight into its window (padding the grid first and then
     permuting it cost three passes: 2.6 against 1.0 ms per bf16 block of 2304 channels).
     """
     batch, h, w, c = x.shape
     blocks = (-(-h // window), -(-w // window))
-    windows = x.new_empty((batch * blocks[0] * blocks[1], window, window, c))
-    grid = _window_grid(windows, batch, blocks, window)
+    windows = x.new_empty((batch * blocks[0] * blocks[1], window * window + spare, c))
+    windows[:, window * window :] = 0
+    grid = _window_grid(windows[:, : window * window], batch, blocks, window)
     for tokens, in_windows in _matching_pieces(x, grid, (h, w), window):
         in_windows.copy_(tokens)
     pad = torch.zeros((), dtype=x.dtype, device=x.device) if fill is None else fill.to(x.dtype)
@@ -287,9 +332,9 @@ def window_partition(x: torch.Tensor, window: int, fill: torch.Tensor | None = N
 
 
 def window_unpartition(windows: torch.Tensor, window: int, padded: tuple[int, int], size: tuple[int, int]) -> torch.Tensor:
-    """Inverse of `window_partition`, dropping the padding: returned contiguous, each token
-    copied once (a strided result made the next linear layer broadcast its weight over 64 rows
-    and run as a batched product, 0.2 s per image)."""
+    """Inverse of `window_partition` for (B * n_windows, window * window, C), dropping the
+    padding: returned contiguous, each token copied once (a strided result made the next linear
+    layer broadcast its weight over 64 rows and run as a batched product, 0.2 s per image)."""
     h, w = size
     blocks = (padded[0] // window, padded[1] // window)
     batch = windows.shape[0] // (blocks[0] * blocks[1])
