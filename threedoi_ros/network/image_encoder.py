@@ -172,9 +172,12 @@ def folded_attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, rel_h: t
     """The bias folded into the dot product, so the fused kernel runs without any mask.
 
     bias[i, j] = rel_h[i, row(j)] + rel_w[i, col(j)] is the dot product of [rel_h_i, rel_w_i] with
-    the one-hot code of key j's row and column, so q' = [q / sqrt(d), rel_h, rel_w] against
-    k' = [k, one-hot] gives the biased logits at scale 1. v is zero-padded to the same width
-    because the fused CPU kernel needs one head size.
+    the one-hot code of key j's row and column, so q' = [q, rel_h, rel_w] against
+    k' = [k, sqrt(d) one-hot] at the kernel's scale 1 / sqrt(d) gives the biased logits. q is thus
+    copied, not multiplied (0.4 against 1.7 ms per bf16 block); with d = 64 both scalings are by
+    powers of two, so the logits are bit for bit those of [q / sqrt(d), rel_h, rel_w] against
+    [k, one-hot] at scale 1. v is zero-padded to the same width because the fused CPU kernel
+    needs one head size.
 
     With `quadrants`, each quadrant of the key grid is attended in turn: its code is half as
     wide, so the heads widen by h/2 + w/2 instead of h + w (to 128 instead of 192 on the 64 x 64
@@ -188,11 +191,11 @@ def folded_attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, rel_h: t
     width = dim + rows + cols
     # Each part written once into place (concatenating and padding cost 9 against 6 ms a block).
     q_folded = q.new_empty((*lead, q.shape[-2], width))
-    torch.mul(q, dim**-0.5, out=q_folded[..., :dim])
+    q_folded[..., :dim] = q
     q_grid = q_folded.unflatten(-2, (h, w))
     k_grid, v_grid = k.unflatten(-2, (h, w)), v.unflatten(-2, (h, w))
     k_folded = k.new_empty((*lead, rows, cols, width))
-    k_folded[..., dim:] = position_code(rows, cols, q.dtype, q.device).view(rows, cols, -1)
+    k_folded[..., dim:] = position_code(rows, cols, q.dtype, q.device).view(rows, cols, -1) * dim**0.5
     v_padded = v.new_zeros((*lead, rows, cols, width))
     parts = []
     for top in range(0, h, rows):
@@ -203,37 +206,30 @@ def folded_attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, rel_h: t
             v_padded[..., :dim] = v_grid[..., top : top + rows, left : left + cols, :]
             keys, values = k_folded.flatten(-3, -2), v_padded.flatten(-3, -2)
             if not quadrants:  # the whole grid at once
-                return F.scaled_dot_product_attention(q_folded, keys, values, scale=1.0)[..., :dim]
-            out, log_sum = _FUSED_CPU_ATTENTION(q_folded, keys, values, scale=1.0)[:2]
+                return F.scaled_dot_product_attention(q_folded, keys, values, scale=dim**-0.5)[..., :dim]
+            out, log_sum = _FUSED_CPU_ATTENTION(q_folded, keys, values, scale=dim**-0.5)[:2]
             parts.append((out[..., :dim], log_sum))
     return _merge_softmaxes(parts)
-
-
-# Query rows merged at a time: the float32 sum of the partial outputs stays in cache (merging
-# the whole 12 x 4096 x 64 at once made four passes over memory: 6.3 against 4.2 ms per block).
-MERGE_ROWS = 256
 
 
 def _merge_softmaxes(parts: list[tuple[torch.Tensor, torch.Tensor]]) -> torch.Tensor:
     """One attention output from (output, log-sum-exp) pairs over disjoint sets of keys.
 
-    Each part's share of the whole softmax is its exp(log-sum-exp), normalised; the sum runs in
-    at least float32, a block of query rows at a time, and the result is token-major like the
-    kernel's own output, so that the heads' concatenation after it is a view.
+    Each part's share of the whole softmax is its exp(log-sum-exp), normalised in at least
+    float32. The weighted sum runs in the parts' own dtype, one rounding per part: in bf16 3.6
+    against 6.4 ms per global block for a float32 sum of blocks of rows, with the fast path's
+    agreement with the exact one unchanged within its noise (mask IoU min 0.973 -> 0.971, mean
+    0.987, depth error 0.88 -> 0.89%). The result is token-major like the kernel's own output, so
+    that the heads' concatenation after it is a view.
     """
     first = parts[0][0]
     batch, heads, length, dim = first.shape
-    dtype = torch.promote_types(first.dtype, torch.float32)
-    shares = torch.softmax(torch.stack([log_sum for _, log_sum in parts]).to(dtype), dim=0).unsqueeze(-1)
+    log_sums = torch.stack([log_sum for _, log_sum in parts])
+    shares = torch.softmax(log_sums.to(torch.promote_types(log_sums.dtype, torch.float32)), dim=0).to(first.dtype).unsqueeze(-1)
     merged = first.new_empty((batch, length, heads, dim)).transpose(1, 2)
-    block = torch.empty((batch, MERGE_ROWS, heads, dim), dtype=dtype, device=first.device).transpose(1, 2)
-    for start in range(0, length, MERGE_ROWS):
-        rows = slice(start, start + MERGE_ROWS)
-        total = block[..., : min(MERGE_ROWS, length - start), :]
-        torch.mul(first[..., rows, :], shares[0][..., rows, :], out=total)
-        for (out, _), share in zip(parts[1:], shares[1:]):
-            total.addcmul_(out[..., rows, :], share[..., rows, :])
-        merged[..., rows, :] = total
+    torch.mul(first, shares[0], out=merged)
+    for (out, _), share in zip(parts[1:], shares[1:]):
+        merged.addcmul_(out, share)
     return merged
 
 
