@@ -11,7 +11,9 @@ import torch
 
 import reference as ref
 from threedoi_ros.axis import decode_axis, encode_axis
-from threedoi_ros.network.image_encoder import PatchEmbed, biased_attention, folded_attention, masked_attention, rel_pos_terms, spare_keys, window_partition, window_unpartition
+from threedoi_ros.checkpoint import synthetic_state_dict
+from threedoi_ros.network.config import TINY
+from threedoi_ros.network.image_encoder import ImageEncoderViT, PatchEmbed, biased_attention, folded_attention, masked_attention, rel_pos_terms, spare_keys, window_partition, window_unpartition
 from threedoi_ros.network.prompt_encoder import PromptEncoder
 from threedoi_ros.postprocess import box_from_mask, low_res_to_model_frame, resize_maps
 from threedoi_ros.preprocess import image_to_input, points_to_model
@@ -250,15 +252,17 @@ def test_attention_reformulations_equal_plain_attention():
         torch.testing.assert_close(attn.image_to_tokens(shared, tokens, tokens, residual=shared), shared + attn(shared.expand(3, -1, -1), tokens, tokens), rtol=1e-10, atol=1e-10)
 
 
+def _synthetic(module: torch.nn.Module, prefix: str, seed: int) -> torch.nn.Module:
+    """`module` with the synthetic TINY checkpoint's weights under `prefix`, in float64."""
+    weights = synthetic_state_dict(TINY, seed)
+    module.load_state_dict({name: weights[prefix + name] for name in module.state_dict()})
+    return module.double()
+
+
 def test_channels_last_upscaling_equals_the_sequential():
-    from threedoi_ros.checkpoint import synthetic_state_dict
-    from threedoi_ros.network.config import TINY
     from threedoi_ros.network.mask_decoder import MaskDecoder
 
-    decoder = MaskDecoder(256)
-    prefix = "mask_decoder."
-    decoder.load_state_dict({k[len(prefix):]: v for k, v in synthetic_state_dict(TINY, 1).items() if k.startswith(prefix) and "_embed" not in k})
-    decoder = decoder.double()
+    decoder = _synthetic(MaskDecoder(256), "mask_decoder.", 1)
     x = torch.randn(2, 256, 16, 16, dtype=torch.float64)
     hyper = torch.randn(2, 32, dtype=torch.float64)
     with torch.no_grad():
@@ -406,3 +410,24 @@ def test_decoders_upscale_only_the_rows_the_model_frame_reads(tiny_predictor):
         torch.testing.assert_close(low_res_to_model_frame(top, size), low_res_to_model_frame(full, size), rtol=0, atol=0)
     with pytest.raises(ValueError, match="top 193 rows, got 192"):
         low_res_to_model_frame(full[:, :192], (768, 1024))
+
+
+def test_encoder_takes_the_rows_of_padding_alone_from_an_input_of_zeros():
+    """With `content_rows` the blocks before the first global one run only on the rows whose
+    windows hold some of the image; the rows below come from an input of zeros, computed once
+    and again after the weights change: the embedding equals the whole computation's."""
+    encoder = _synthetic(ImageEncoderViT(TINY), "image_encoder.", 3)
+    image = torch.zeros(1, 3, 1024, 1024, dtype=torch.float64)
+    image[..., :768, :] = torch.randn(1, 3, 768, 1024, dtype=torch.float64)
+    with torch.no_grad():
+        torch.testing.assert_close(encoder(image, content_rows=768), encoder(image), rtol=1e-10, atol=1e-10)
+        assert encoder._padding_cache[1].shape == (1, 8, 64, 64)  # token rows 56..63: windows of padding alone
+        cached = encoder._padding_cache[1]
+        encoder(image, content_rows=768)
+        assert encoder._padding_cache[1] is cached
+        encoder.blocks[0].mlp.lin2.bias.add_(0.5)
+        torch.testing.assert_close(encoder(image, content_rows=768), encoder(image), rtol=1e-10, atol=1e-10)
+        assert encoder._padding_cache[1] is not cached
+    assert encoder._rows_with_content(1024) == 64 and encoder._rows_with_content(224) == 14
+    with pytest.raises(ValueError, match="content_rows: expected 1 to 1024 pixel rows, got 0"):
+        encoder(image, content_rows=0)

@@ -128,7 +128,7 @@ class Predictor:
         """Encode an HxWx3 uint8 RGB image of any size and compute its depth."""
         rgb = validate_image(rgb)
         start = time.perf_counter()
-        context = self.net.encode(image_to_input(rgb, self.device))
+        context = self.net.encode(image_to_input(rgb, self.device), content_rows=MODEL_HEIGHT)
         depth = low_res_to_model_frame(self.net.decode_depth(context), (MODEL_HEIGHT, MODEL_WIDTH))
         self._context = context
         self._depth = depth[0].float().cpu().numpy()

@@ -400,17 +400,58 @@ class ImageEncoderViT(nn.Module):
             nn.Conv2d(config.out_chans, config.out_chans, kernel_size=3, padding=1, bias=False),
             LayerNorm2d(config.out_chans),
         )
+        self._first_global = min(config.global_attn_indexes, default=config.depth)
+        self._padding_cache: tuple[tuple, torch.Tensor] | None = None
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, content_rows: int | None = None) -> torch.Tensor:
         """Each layer computes in its weights' dtype; the residual stream is in the dtype of
-        `pos_embed` (see `set_compute_dtype`)."""
-        x = self.patch_embed(x.to(self.patch_embed.proj.weight.dtype)) + self.pos_embed
-        for block in self.blocks:
-            x = block(x)
-        x = x.permute(0, 3, 1, 2)
+        `pos_embed` (see `set_compute_dtype`).
+
+        `content_rows`: the image fills only that many pixel rows at the top of `x`, and the rows
+        below are zeros (the model frame's 768 of 1024). The windowed blocks before the first
+        global one never look across windows, so windows of zeros alone give every image the same
+        tokens: those rows come from `_padding_rows`, and the patch embedding and those blocks run
+        on the rows above (for ViT-B 56 of 64 token rows and 20 of 25 windows in blocks 0 and 1).
+        """
+        rows = self._rows_with_content(content_rows)
+        dtype = self.patch_embed.proj.weight.dtype
+        tokens = self.patch_embed(x[..., : rows * self.config.patch_size, :].to(dtype)) + self.pos_embed[:, :rows]
+        for block in self.blocks[: self._first_global]:
+            tokens = block(tokens)
+        if rows < self.config.grid_size:
+            tokens = torch.cat([tokens, self._padding_rows(rows).expand(x.shape[0], -1, -1, -1)], dim=1)
+        for block in self.blocks[self._first_global :]:
+            tokens = block(tokens)
+        tokens = tokens.permute(0, 3, 1, 2)
         for layer in self.neck:
-            x = layer(x.to(layer.weight.dtype))
-        return x
+            tokens = layer(tokens.to(layer.weight.dtype))
+        return tokens
+
+    def _rows_with_content(self, content_rows: int | None) -> int:
+        """Token rows down to the end of the last row of windows holding any of the image's
+        `content_rows` pixel rows (all rows without it)."""
+        grid, patch, window = self.config.grid_size, self.config.patch_size, self.config.window_size
+        if content_rows is None or self._first_global == 0:
+            return grid
+        if not 0 < content_rows <= self.img_size:
+            raise ValueError(f"content_rows: expected 1 to {self.img_size} pixel rows, got {content_rows}")
+        return min(grid, -(-content_rows // (patch * window)) * window)
+
+    def _padding_rows(self, rows: int) -> torch.Tensor:
+        """(1, grid - rows, grid, C): the tokens of an input of zeros from token row `rows` down,
+        after the blocks before the first global one. Computed once and kept until a parameter
+        it depends on changes (`load_state_dict`, `set_compute_dtype`)."""
+        params = [self.patch_embed.proj.weight, self.patch_embed.proj.bias, self.pos_embed]
+        params += [p for block in self.blocks[: self._first_global] for p in block.parameters()]
+        key = (rows, *((p.data_ptr(), p._version, p.dtype) for p in params))
+        if self._padding_cache is None or self._padding_cache[0] != key:
+            grid, patch, weight = self.config.grid_size, self.config.patch_size, self.patch_embed.proj.weight
+            zeros = weight.new_zeros((1, 3, (grid - rows) * patch, grid * patch))
+            tokens = self.patch_embed(zeros) + self.pos_embed[:, rows:]
+            for block in self.blocks[: self._first_global]:
+                tokens = block(tokens)
+            self._padding_cache = (key, tokens)
+        return self._padding_cache[1]
 
 
 def set_compute_dtype(encoder: ImageEncoderViT, dtype: torch.dtype) -> None:

@@ -54,10 +54,10 @@ class ThreeDOINet(nn.Module):
         self.depth_decoder = MaskDecoder(DECODER_DIM)
         self.depth_query = nn.Embedding(2, DECODER_DIM)
 
-    def encode(self, image: torch.Tensor) -> ImageContext:
+    def encode(self, image: torch.Tensor, content_rows: int | None = None) -> ImageContext:
         """(1, 3, 1024, 1024) normalised, padded image -> its embedding, grid positions and the
-        query decoders' image side."""
-        embedding, positions = self.image_encoder(image), self.prompt_encoder.dense_pe()
+        query decoders' image side. `content_rows`: see `ImageEncoderViT.forward`."""
+        embedding, positions = self.image_encoder(image, content_rows), self.prompt_encoder.dense_pe()
         dense = self.prompt_encoder.dense_embedding()
         return ImageContext(
             embedding=embedding,
