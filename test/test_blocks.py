@@ -309,7 +309,7 @@ def test_masked_attention_gives_spare_keys_no_weight(grid):
     """Keys after the grid's (`spare_keys`), however large, change nothing: float64 equals the
     softmax over the grid's keys, and bf16 its own result without them."""
     torch.manual_seed(2)
-    length, spare = grid * grid, spare_keys(grid * grid) or 16
+    length, spare = grid * grid, spare_keys(grid * grid, torch.bfloat16) or 16
     q = torch.randn(2, 3, length, 16, dtype=torch.float64)
     k, v = (torch.randn(2, 3, length + spare, 16, dtype=torch.float64) * 10 for _ in range(2))
     rel_h, rel_w = (torch.randn(2, 3, grid, grid, grid, dtype=torch.float64) for _ in range(2))
@@ -320,8 +320,9 @@ def test_masked_attention_gives_spare_keys_no_weight(grid):
     torch.testing.assert_close(masked_attention(*low).double(), without.double(), rtol=0.01, atol=0.01)  # a rounding apart
 
 
-def test_spare_keys_round_windows_up_to_a_multiple_of_16():
-    assert [spare_keys(n) for n in (196, 192, 49, 1)] == [12, 0, 15, 15]
+def test_spare_keys_round_windows_up_to_a_multiple_of_16_where_the_mask_is_a_product():
+    assert [spare_keys(n, torch.bfloat16) for n in (196, 192, 49, 1)] == [12, 0, 15, 15]
+    assert spare_keys(196, torch.float16) == 12 and spare_keys(196, torch.float32) == 0
 
 
 @pytest.mark.parametrize("grid, kernel_calls", [(40, 4), (39, 0)], ids=["even", "odd"])

@@ -103,11 +103,13 @@ def masked_attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, rel_h: t
     return out
 
 
-def spare_keys(tokens: int) -> int:
-    """Keys to append to a window of `tokens` so that their number is a multiple of 16: the CPU
-    kernel runs such lengths faster (196 -> 208 keys per 14x14 window: 9.7 against 8.0 ms per
-    bf16 block, 26.1 against 24.4 ms per float32 one). Zeros, and masked out."""
-    return -tokens % 16
+def spare_keys(tokens: int, dtype: torch.dtype) -> int:
+    """Keys to append to a window of `tokens` so that their number is a multiple of 16, where the
+    mask is a product with `mask_code` (bf16/fp16): the CPU kernel runs such lengths faster (196 ->
+    208 keys per 14x14 window: 9.7 against 8.0 ms per bf16 block). Zeros, and masked out. None in
+    float32, whose broadcast mask builds the wider rows slower than the kernel gains (a windowed
+    block 6 ms slower)."""
+    return 0 if dtype in (torch.float32, torch.float64) else -tokens % 16
 
 
 def _mask_buffer(rel_h: torch.Tensor, rows: int, spare: int) -> torch.Tensor:
@@ -256,7 +258,7 @@ class Attention(nn.Module):
             # The padded tokens are zeros, so their q, k, v are the qkv bias: fill them in
             # directly rather than running the projection on them.
             grid = (self.window, self.window)
-            qkv, padded = window_partition(qkv, self.window, fill=self.qkv.bias, spare=spare_keys(self.window**2))
+            qkv, padded = window_partition(qkv, self.window, fill=self.qkv.bias, spare=spare_keys(self.window**2, qkv.dtype))
             out = window_unpartition(self._attend(qkv, grid), self.window, padded, (h, w))
         else:
             out = self._attend(qkv.flatten(1, 2), (h, w)).view(batch, h, w, -1)
