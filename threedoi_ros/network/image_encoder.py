@@ -433,10 +433,10 @@ class ImageEncoderViT(nn.Module):
         """Token rows down to the end of the last row of windows holding any of the image's
         `content_rows` pixel rows (all rows without it)."""
         grid, patch, window = self.config.grid_size, self.config.patch_size, self.config.window_size
+        if content_rows is not None and not 0 < content_rows <= self.img_size:
+            raise ValueError(f"content_rows: expected 1 to {self.img_size} pixel rows, got {content_rows}")
         if content_rows is None or self._first_global == 0:
             return grid
-        if not 0 < content_rows <= self.img_size:
-            raise ValueError(f"content_rows: expected 1 to {self.img_size} pixel rows, got {content_rows}")
         return min(grid, -(-content_rows // (patch * window)) * window)
 
     def _padding_rows(self, rows: int) -> torch.Tensor:
