@@ -250,6 +250,32 @@ def test_attention_reformulations_equal_plain_attention():
         one_by_one = torch.cat([attn(tokens[i : i + 1], shared, image_v[:1]) for i in range(3)])
         torch.testing.assert_close(attn(tokens, shared, image_v[:1]), one_by_one, rtol=1e-10, atol=1e-10)
         torch.testing.assert_close(attn.image_to_tokens(shared, tokens, tokens, residual=shared), shared + attn(shared.expand(3, -1, -1), tokens, tokens), rtol=1e-10, atol=1e-10)
+        torch.testing.assert_close(attn.image_to_tokens(image_k[one], tokens[one], tokens[one], residual=image_v[one]), image_v[one] + attn(image_k[one], tokens[one], tokens[one]), rtol=1e-10, atol=1e-10)
+        positions = torch.randn(1, 4096, 256, dtype=torch.float64)  # the grid's, shared by every prompt
+        for batch in (slice(None), one):
+            expected = attn(tokens[batch], image_k[batch] + positions, image_v[batch])
+            torch.testing.assert_close(attn.tokens_to_image(tokens[batch], image_k[batch], image_v[batch], positions), expected, rtol=1e-10, atol=1e-10)
+
+
+def test_transformer_reads_only_the_tokens_asked_for():
+    """The final attention for the read tokens alone gives those tokens' rows of the whole output,
+    and the image side shared by every prompt is stored in the layout its products read."""
+    from threedoi_ros.network.transformer import TwoWayTransformer
+
+    transformer = _synthetic(TwoWayTransformer(), "mask_decoder.transformer.", 2)
+    torch.manual_seed(0)
+    with torch.no_grad():
+        image = transformer.image_tokens(torch.randn(1, 256, 16, 16, dtype=torch.float64), torch.randn(1, 256, 16, 16, dtype=torch.float64))
+        tokens = torch.randn(3, 7, 256, dtype=torch.float64)
+        everything, keys = transformer(image, tokens)
+        read, read_keys = transformer(image, tokens, read=slice(1, 2))
+        k, v = transformer.layers[0].cross_attn_token_to_image.project(image.keys_with_positions, image.keys)
+    assert everything.shape == (3, 7, 256) and read.shape == (3, 1, 256)
+    torch.testing.assert_close(read, everything[:, 1:2], rtol=1e-12, atol=1e-12)
+    torch.testing.assert_close(read_keys, keys, rtol=0, atol=0)
+    stored_k, stored_v = image.first_projected
+    assert stored_k.transpose(-2, -1).is_contiguous() and stored_v.is_contiguous()
+    assert torch.equal(stored_k, k) and torch.equal(stored_v, v)
 
 
 def _synthetic(module: torch.nn.Module, prefix: str, seed: int) -> torch.nn.Module:
@@ -373,6 +399,20 @@ def test_bf16_linear_with_its_epilogue_equals_linear_then_activation(act):
         got = layers.linear(x, layer.weight, layer.bias, act)
     assert got.dtype == torch.bfloat16 and got.shape == (2, 7, 200)
     torch.testing.assert_close(got.double(), reference, rtol=0.02, atol=0.02)
+
+
+@pytest.mark.parametrize("act", [None, torch.nn.GELU()], ids=["none", "gelu"])
+def test_float32_linear_fused_on_request_equals_linear_then_activation(act):
+    from threedoi_ros.network import layers
+
+    torch.manual_seed(0)
+    layer = torch.nn.Linear(64, 128)
+    x = torch.randn(300, 64)
+    with torch.no_grad():
+        expected = layer(x) if act is None else act(layer(x))
+        got = layers.linear(x, layer.weight, layer.bias, act, fuse_float32=True)
+    assert got.dtype == torch.float32 and got.shape == (300, 128)
+    torch.testing.assert_close(got, expected, rtol=1e-5, atol=1e-5)
 
 
 @pytest.mark.parametrize("dtype", [torch.bfloat16, torch.float32], ids=["bf16", "fp32"])

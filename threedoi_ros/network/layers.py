@@ -40,17 +40,21 @@ def _onednn_bf16_linear() -> bool:
 _HAS_ONEDNN_LINEAR = _onednn_bf16_linear()
 
 
-def linear(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor, act: nn.Module | None = None, residual: torch.Tensor | None = None) -> torch.Tensor:
+def linear(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor, act: nn.Module | None = None, residual: torch.Tensor | None = None, fuse_float32: bool = False) -> torch.Tensor:
     """act(x W^T + b), plus `residual` when given, in the weight's dtype, for a (out, in) weight
     as nn.Linear stores it.
 
     On the CPU in bf16 this is one oneDNN call with the bias and the activation (or the residual
     sum) in its epilogue: torch's linear first copies the bias into every output row, and the
     activation and the sum are each another pass over the output (together about 0.1 s of a
-    1.5 s ViT-B encoding; the residual sums alone 5 to 10 ms).
+    1.5 s ViT-B encoding; the residual sums alone 5 to 10 ms). `fuse_float32` takes the same call
+    in float32: for the decoders' upscaling it gives torch's bits, faster (12544 x 64 by 64 x 128
+    with GELU: 1.8 -> 1.4 ms); for the encoder's products it is slower (4096 x 768 by 768 x 3072:
+    93 -> 102 ms), hence a choice per call.
     """
     x = x.to(weight.dtype)
-    if x.device.type == "cpu" and x.dtype == torch.bfloat16 and _HAS_ONEDNN_LINEAR and (act is None or type(act) in _EPILOGUES):
+    fusable = x.dtype == torch.bfloat16 or (fuse_float32 and x.dtype == torch.float32)
+    if x.device.type == "cpu" and fusable and _HAS_ONEDNN_LINEAR and (act is None or type(act) in _EPILOGUES):
         if residual is not None and act is None:
             return torch.ops.mkldnn._linear_pointwise.binary(x, residual.to(x.dtype), weight, bias, "add")
         if residual is None:

@@ -75,8 +75,8 @@ class MaskDecoder(nn.Module):
         tokens = torch.cat([output_tokens.unsqueeze(0).expand(n, -1, -1), sparse_prompt.to(dtype)], dim=1)
         (h, w), c = image.grid, image.keys.shape[-1]
 
-        hs, keys = self.transformer(image, tokens)
-        mask_token_out = hs[:, 1, :]  # mask token 0: the single-mask output
+        hs, keys = self.transformer(image, tokens, read=slice(1, 2))  # mask token 0: the single-mask output
+        mask_token_out = hs[:, 0, :]
 
         hyper = self.output_hypernetworks_mlps[0](mask_token_out.to(self.output_hypernetworks_mlps[0].layers[0].weight.dtype))
         token_rows = h if rows is None else min(h, -(-rows // 4))  # each token row upscales to 4 rows
@@ -94,8 +94,9 @@ class MaskDecoder(nn.Module):
         logits are shuffled into place. (Measured on 5 queries: chunks of 512 tokens cost 6 ms
         more in fp32 and 12 ms more in bf16 in extra calls; all prompts in one go, 6 ms more in
         fp32.) Same arithmetic as the Sequential, without its slow transposed-convolution kernel;
-        in bf16 the biases and the second GELU run in the products' epilogue (`linear`: 102 -> 99 ms
-        for 5 queries; float32 bitwise unchanged).
+        the biases and the second GELU run in the products' epilogue (`linear`; bf16: 102 -> 99 ms
+        for 5 queries; float32, `fuse_float32`: the same bits as torch's linear on this machine,
+        and the bias copy and the GELU pass saved).
         """
         up1, norm, act1, up2, act2 = self.output_upscaling
         w1, b1 = _deconv_matrix(up1)
@@ -105,9 +106,9 @@ class MaskDecoder(nn.Module):
         hyper = hyper.to(w1.dtype)
         out = keys.new_empty((n, h * w, 16))  # per token: (a, b, c, d) offsets of its 4x4 pixels
         for i in range(n):
-            y = linear(tokens[i], w1.T, b1).view(-1, up1.weight.shape[1])  # rows: (token, a, b)
+            y = linear(tokens[i], w1.T, b1, fuse_float32=True).view(-1, up1.weight.shape[1])  # rows: (token, a, b)
             y = act1(F.layer_norm(y, norm.weight.shape, norm.weight, norm.bias, norm.eps))
-            z = linear(y, w2.T, b2, act2).view(-1, up2.weight.shape[1])  # rows: (token, a, b, c, d)
+            z = linear(y, w2.T, b2, act2, fuse_float32=True).view(-1, up2.weight.shape[1])  # rows: (token, a, b, c, d)
             out[i] = (z @ hyper[i]).view(h * w, 16)
         logits = out.view(n, h, w, 2, 2, 2, 2)  # pixel (4y + 2a + c, 4x + 2b + d) is [y, x, a, b, c, d]
         return logits.permute(0, 1, 3, 5, 2, 4, 6).reshape(n, 4 * h, 4 * w)

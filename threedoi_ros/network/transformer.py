@@ -32,14 +32,15 @@ def reduced_precision_products(device: torch.device) -> Iterator[None]:
         backend.fp32_precision = previous
 
 
-def _times_transposed(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    """a @ b^T for batches (N, M, C) and (N, L, C). A batch of one goes through the plain matrix
-    product: with a batch of one in bf16-input mode torch's batched product first copies the
-    transposed operand (2.8 against 0.2 ms for 56 x 256 by 4096 x 256), and in float32 it is
-    slower too (0.7 against 0.5 ms)."""
+def _times_transposed(a: torch.Tensor, b: torch.Tensor, add: torch.Tensor | None = None) -> torch.Tensor:
+    """a @ b^T (+ `add`, of the result's shape) for batches (N, M, C) and (N, L, C). A batch of one
+    goes through the plain matrix product: with a batch of one in bf16-input mode torch's batched
+    product first copies the transposed operand (2.8 against 0.2 ms for 56 x 256 by 4096 x 256),
+    and in float32 it is slower too (0.7 against 0.5 ms)."""
     if a.shape[0] == 1:
-        return (a[0] @ b[0].T).unsqueeze(0)
-    return a @ b.transpose(1, 2)
+        product = a[0] @ b[0].T if add is None else torch.addmm(add[0], a[0], b[0].T)
+        return product.unsqueeze(0)
+    return a @ b.transpose(1, 2) if add is None else torch.baddbmm(add, a, b.transpose(1, 2))
 
 
 def _in_chosen_precision(method: Callable[..., torch.Tensor]) -> Callable[..., torch.Tensor]:
@@ -106,19 +107,23 @@ class Attention(nn.Module):
         return self.out_proj(out.transpose(1, 2).reshape(batch, n, heads * dim))
 
     @_in_chosen_precision
-    def tokens_to_image(self, tokens: torch.Tensor, image_k: torch.Tensor, image_v: torch.Tensor) -> torch.Tensor:
-        """`forward(tokens, image_k, image_v)` for a few tokens (N, T, C) over many image tokens
-        (N, L, C), without projecting the L image tokens.
+    def tokens_to_image(self, tokens: torch.Tensor, image_k: torch.Tensor, image_v: torch.Tensor, positions: torch.Tensor | None = None) -> torch.Tensor:
+        """`forward(tokens, image_k + positions, image_v)` for a few tokens (N, T, C) over many
+        image tokens (N, L, C) and their positions (1, L, C), without projecting the L image tokens.
 
         Same result by associativity: (W_k x + b_k) . q = x . (W_k^T q) + b_k . q, and the last
         term is constant over x so the softmax drops it; the weighted sum of W_v x + b_v is
         W_v (weighted sum of x) + b_v since the weights sum to one. Costs T * heads dot products
-        per image token instead of two projections of every image token.
+        per image token instead of two projections of every image token. The positions' share,
+        the same image for every prompt, is one product for all N prompts' rows, which for a few
+        rows costs less than adding the positions to every prompt's image tokens (the final
+        attention, 5 queries: 1.9 -> 1.0 ms with bf16 inputs, 2.4 -> 2.0 ms in float32).
         """
         n, t, _ = tokens.shape
         q = self._heads(self.q_proj(tokens))  # (N, heads, T, d)
         q_in = torch.einsum("nhtd,hdc->nhtc", q / math.sqrt(q.shape[-1]), self._head_weights(self.k_proj)).flatten(1, 2)
-        attn = _times_transposed(q_in, image_k).softmax(dim=-1)  # (N, heads*T, L)
+        at_positions = None if positions is None else (q_in.reshape(-1, q_in.shape[-1]) @ positions[0].T).view(n, -1, positions.shape[1])
+        attn = _times_transposed(q_in, image_k, at_positions).softmax(dim=-1)  # (N, heads*T, L)
         mixed = (attn @ image_v).view(n, self.num_heads, t, -1)  # (N, heads, T, C)
         out = torch.einsum("nhtc,hdc->nhtd", mixed, self._head_weights(self.v_proj))
         out = out + self.v_proj.bias.view(self.num_heads, 1, -1)
@@ -145,7 +150,7 @@ class Attention(nn.Module):
         t = k.shape[2]
         k_in = torch.einsum("nhtd,hdc->nhtc", k, self._head_weights(self.q_proj)).flatten(1, 2)  # (N, heads*T, C)
         offset = torch.einsum("nhtd,hd->nht", k, self.q_proj.bias.view(self.num_heads, -1)).reshape(n, -1, 1)
-        if image_q.shape[0] == 1 < n:  # shared image tokens: one product for all prompts' rows (the
+        if image_q.shape[0] == 1:  # shared image tokens, or one prompt: one product for all rows (the
             # batched bf16 product copies the broadcast image once per prompt: 7 ms of 5 queries)
             logits = torch.addmm(offset.view(-1, 1), k_in.reshape(-1, k_in.shape[-1]), image_q[0].T)
         else:
@@ -250,17 +255,27 @@ class TwoWayTransformer(nn.Module):
         keys = image_embedding.flatten(2).transpose(1, 2).contiguous()
         positions = image_pe.flatten(2).transpose(1, 2).contiguous()
         keys_with_positions = keys + positions
-        first_projected = self.layers[0].cross_attn_token_to_image.project(keys_with_positions, keys)
-        return ImageTokens(keys, positions, keys_with_positions, first_projected, (image_embedding.shape[2], image_embedding.shape[3]))
+        projected_k, projected_v = self.layers[0].cross_attn_token_to_image.project(keys_with_positions, keys)
+        # k as the transpose of a contiguous (heads, d, h*w) and v contiguous: the products q k^T
+        # and attn v read them in place, where each would otherwise copy its operand on every
+        # `predict` (5 queries: 1.1 and 0.5 ms)
+        projected_k = projected_k.transpose(-2, -1).contiguous().transpose(-2, -1)
+        return ImageTokens(keys, positions, keys_with_positions, (projected_k, projected_v.contiguous()), (image_embedding.shape[2], image_embedding.shape[3]))
 
-    def forward(self, image: ImageTokens, point_embedding: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """One image's tokens and the prompts' tokens (B, T, C) -> tokens (B, T, C), image tokens
+    def forward(self, image: ImageTokens, point_embedding: torch.Tensor, read: slice = slice(None)) -> tuple[torch.Tensor, torch.Tensor]:
+        """One image's tokens and the prompts' tokens (B, T, C) -> tokens (B, T', C), image tokens
         (B, h*w, C). The image is shared by all B prompts until the first layer makes its tokens
-        prompt-specific."""
+        prompt-specific.
+
+        `read`: the tokens the caller reads (T' of them). Only the final attention depends on the
+        choice: each token's row of it is independent of the others', so it runs for those alone
+        (the decoders read one of 7 tokens: 5 queries take 8 ms less in float32, 2.6 ms less on
+        the fast path)."""
         queries, keys, keys_with_pe, projected = point_embedding, image.keys, image.keys_with_positions, image.first_projected
         for i, layer in enumerate(self.layers):  # after the first layer the image tokens are the previous layer's output
             if i > 0:
                 keys_with_pe, projected = keys + image.positions, None
             queries, keys = layer(queries, keys, keys_with_pe, point_embedding, keys_owned=i > 0, projected=projected)
-        attn_out = self.final_attn_token_to_image.tokens_to_image(queries + point_embedding, keys + image.positions, keys)
+        queries = queries[:, read]
+        attn_out = self.final_attn_token_to_image.tokens_to_image(queries + point_embedding[:, read], keys, keys, image.positions)
         return self.norm_final_attn(queries + attn_out), keys
