@@ -33,13 +33,17 @@ def reduced_precision_products(device: torch.device) -> Iterator[None]:
 
 
 def _times_transposed(a: torch.Tensor, b: torch.Tensor, add: torch.Tensor | None = None) -> torch.Tensor:
-    """a @ b^T (+ `add`, of the result's shape) for batches (N, M, C) and (N, L, C). A batch of one
-    goes through the plain matrix product: with a batch of one in bf16-input mode torch's batched
-    product first copies the transposed operand (2.8 against 0.2 ms for 56 x 256 by 4096 x 256),
-    and in float32 it is slower too (0.7 against 0.5 ms)."""
-    if a.shape[0] == 1:
-        product = a[0] @ b[0].T if add is None else torch.addmm(add[0], a[0], b[0].T)
-        return product.unsqueeze(0)
+    """a @ b^T (+ `add`, broadcastable to the result) for batches (N, M, C) and (N or 1, L, C).
+
+    Where b is one batch (image tokens shared by every prompt, or a single prompt), all of a's
+    rows go through one plain matrix product: the batched product would copy the broadcast b once
+    per prompt (7 ms of 5 queries in bf16), and for a batch of one in bf16-input mode it first
+    copies the transposed operand (2.8 against 0.2 ms for 56 x 256 by 4096 x 256; in float32 0.7
+    against 0.5 ms)."""
+    if b.shape[0] == 1:
+        rows = a.reshape(-1, a.shape[-1])
+        product = rows @ b[0].T if add is None else torch.addmm(add.reshape(-1, add.shape[-1]), rows, b[0].T)
+        return product.view(a.shape[0], a.shape[1], -1)
     return a @ b.transpose(1, 2) if add is None else torch.baddbmm(add, a, b.transpose(1, 2))
 
 
@@ -150,11 +154,7 @@ class Attention(nn.Module):
         t = k.shape[2]
         k_in = torch.einsum("nhtd,hdc->nhtc", k, self._head_weights(self.q_proj)).flatten(1, 2)  # (N, heads*T, C)
         offset = torch.einsum("nhtd,hd->nht", k, self.q_proj.bias.view(self.num_heads, -1)).reshape(n, -1, 1)
-        if image_q.shape[0] == 1:  # shared image tokens, or one prompt: one product for all rows (the
-            # batched bf16 product copies the broadcast image once per prompt: 7 ms of 5 queries)
-            logits = torch.addmm(offset.view(-1, 1), k_in.reshape(-1, k_in.shape[-1]), image_q[0].T)
-        else:
-            logits = torch.baddbmm(offset, k_in, image_q.transpose(1, 2))
+        logits = _times_transposed(k_in, image_q, offset)  # (N, heads*T, L)
         # softmax over the T tokens along dim -2: a last axis of length T would be far slower
         attn = logits.view(n, self.num_heads, t, length).softmax(dim=-2).view(n, -1, length)  # (N, heads*T, L)
         w_out = self.out_proj.weight.view(self.out_proj.weight.shape[0], self.num_heads, -1)  # (C, heads, d)
