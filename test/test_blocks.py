@@ -13,7 +13,7 @@ import reference as ref
 from threedoi_ros.axis import decode_axis, encode_axis
 from threedoi_ros.checkpoint import synthetic_state_dict
 from threedoi_ros.network.config import TINY
-from threedoi_ros.network.image_encoder import ImageEncoderViT, PatchEmbed, biased_attention, folded_attention, masked_attention, rel_pos_terms, spare_keys, window_partition, window_unpartition
+from threedoi_ros.network.image_encoder import Attention, ImageEncoderViT, PatchEmbed, biased_attention, filled_tokens, folded_attention, masked_attention, rel_pos_terms, spare_keys, window_partition, window_unpartition
 from threedoi_ros.network.prompt_encoder import PromptEncoder
 from threedoi_ros.postprocess import box_from_mask, low_res_to_model_frame, resize_maps
 from threedoi_ros.preprocess import image_to_input, points_to_model
@@ -56,55 +56,81 @@ def test_dense_positional_encoding_uses_cell_centres():
         assert pe[129, row, col].item() == pytest.approx(math.cos(2 * math.pi * v), abs=1e-5)
 
 
-@pytest.mark.parametrize("batch, size", [(2, (5, 7)), (1, (14, 14))])
-def test_rel_pos_terms_dot_each_query_with_its_offsets_row(batch, size):
+@pytest.mark.parametrize("batch, size, keys", [(2, (5, 7), None), (1, (14, 14), None), (2, (8, 14), (14, 14)), (1, (14, 8), (14, 14)), (1, (3, 2), (5, 7))])
+def test_rel_pos_terms_dot_each_query_with_its_offsets_row(batch, size, keys):
     """rel_h[i, r] = q_i . R_h[row(i) - r + h - 1] and rel_w[i, c] = q_i . R_w[col(i) - c + w - 1],
-    written out query by query, for a strided q like the projection's."""
-    h, w = size
+    written out query by query, for a strided q like the projection's, with the queries on the
+    whole key grid or on its top-left part."""
+    rows, cols = size
+    h, w = keys or size
     torch.manual_seed(0)
-    qkv = torch.randn(batch, h * w, 3, 2, 8, dtype=torch.float64)
-    q = qkv.permute(2, 0, 3, 1, 4)[0]  # (B, heads, h*w, C) as the encoder's view
+    qkv = torch.randn(batch, rows * cols, 3, 2, 8, dtype=torch.float64)
+    q = qkv.permute(2, 0, 3, 1, 4)[0]  # (B, heads, rows*cols, C) as the encoder's view
     table_h, table_w = torch.randn(2 * h - 1, 8, dtype=torch.float64), torch.randn(2 * w - 1, 8, dtype=torch.float64)
-    rel_h, rel_w = rel_pos_terms(q, table_h, table_w, size)
-    assert rel_h.shape == (batch, 2, h, w, h) and rel_w.shape == (batch, 2, h, w, w)
-    for i in range(h * w):
-        row, col = divmod(i, w)
+    rel_h, rel_w = rel_pos_terms(q, table_h, table_w, size, keys)
+    assert rel_h.shape == (batch, 2, rows, cols, h) and rel_w.shape == (batch, 2, rows, cols, w)
+    for i in range(rows * cols):
+        row, col = divmod(i, cols)
         expected_h = q[:, :, i] @ table_h[row - torch.arange(h) + h - 1].T
         expected_w = q[:, :, i] @ table_w[col - torch.arange(w) + w - 1].T
         torch.testing.assert_close(rel_h[:, :, row, col], expected_h, rtol=1e-12, atol=1e-12)
         torch.testing.assert_close(rel_w[:, :, row, col], expected_w, rtol=1e-12, atol=1e-12)
     with pytest.raises(ValueError, match=f"rel_pos_w has {2 * w - 3} rows, expected {2 * w - 1}"):
-        rel_pos_terms(q, table_h, table_w[:-2], size)
+        rel_pos_terms(q, table_h, table_w[:-2], size, keys)
 
 
-def test_window_partition_pads_with_zeros_and_round_trips():
+def test_window_partition_groups_windows_by_how_the_grid_fills_them_and_round_trips():
     x = torch.randn(1, 64, 64, 3)
-    windows, padded = window_partition(x, 14)
-    assert padded == (70, 70) and windows.shape == (25, 196, 3)
-    grid = windows.view(25, 14, 14, 3)
-    assert torch.all(grid[4, :, 8:] == 0)  # last window of the first row: columns 64..69 are padding
-    assert torch.all(grid[20, 8:] == 0)
-    assert torch.equal(window_unpartition(windows, 14, padded, (64, 64)), x)
+    groups = window_partition(x, 14)
+    assert [(tuple(windows.shape), filled) for windows, filled in groups] == [
+        ((16, 196, 3), (14, 14)), ((4, 196, 3), (14, 8)), ((4, 196, 3), (8, 14)), ((1, 196, 3), (8, 8))]
+    assert torch.all(groups[1][0].view(4, 14, 14, 3)[:, :, 8:] == 0)  # right edge: columns 64..69 are padding
+    assert torch.all(groups[2][0].view(4, 14, 14, 3)[:, 8:] == 0)
+    assert torch.equal(groups[3][0].view(14, 14, 3)[:8, :8], x[0, 56:, 56:])
+    assert torch.equal(window_unpartition([filled_tokens(windows, (14, 14), filled) for windows, filled in groups], 14, (64, 64)), x)
 
 
 @pytest.mark.parametrize("batch, h, w, window", [(2, 28, 28, 14), (1, 30, 17, 7), (3, 5, 9, 4), (1, 13, 13, 14)])
 def test_window_partition_matches_padding_then_permuting(batch, h, w, window):
     """Against the plain recipe (pad the grid with the fill, cut it into windows), for grids that
-    divide evenly, leave a partial last window, or fit in a single one; spare rows after each
-    window are zeros."""
+    divide evenly, leave a partial last window, or fit in a single one: each group holds the
+    windows it names, in order; spare rows after each window are zeros."""
     x, fill = torch.randn(batch, h, w, 5), torch.randn(5)
     hp, wp = -(-h // window) * window, -(-w // window) * window
     grid = fill.expand(batch, hp, wp, 5).clone()
     grid[:, :h, :w] = x
-    expected = grid.view(batch, hp // window, window, wp // window, window, 5).permute(0, 1, 3, 2, 4, 5).reshape(-1, window * window, 5)
-    windows, padded = window_partition(x, window, fill=fill)
-    assert padded == (hp, wp)
-    assert torch.equal(windows, expected)
-    back = window_unpartition(windows, window, padded, (h, w))
+    expected = grid.view(batch, hp // window, window, wp // window, window, 5).permute(0, 1, 3, 2, 4, 5).reshape(batch, hp // window, wp // window, window * window, 5)
+
+    def blocks(size: int, filled: int) -> slice:
+        return slice(0, size // window) if filled == window else slice(size // window, size // window + 1)
+
+    groups = window_partition(x, window, fill=fill)
+    assert sum(windows.shape[0] for windows, _ in groups) == batch * (hp // window) * (wp // window)
+    for windows, (rows, cols) in groups:
+        assert torch.equal(windows, expected[:, blocks(h, rows), blocks(w, cols)].reshape(-1, window * window, 5))
+    back = window_unpartition([filled_tokens(windows, (window, window), filled) for windows, filled in groups], window, (h, w))
     assert back.is_contiguous() and torch.equal(back, x)
-    with_spare, _ = window_partition(x, window, fill=fill, spare=3)
-    assert with_spare.shape == (expected.shape[0], window * window + 3, 5)
-    assert torch.equal(with_spare[:, : window * window], expected) and torch.all(with_spare[:, window * window :] == 0)
+    for (with_spare, _), (windows, _) in zip(window_partition(x, window, fill=fill, spare=3), groups):
+        assert with_spare.shape == (windows.shape[0], window * window + 3, 5)
+        assert torch.equal(with_spare[:, : window * window], windows) and torch.all(with_spare[:, window * window :] == 0)
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.bfloat16])
+def test_windows_attend_from_their_filled_part_only(dtype):
+    """A window's queries on its filled top-left part give those rows of the whole window's
+    attention (every key, padded or not, still attended): the float64 exact path and the bf16
+    one, whose mask is a product and whose keys include spare ones."""
+    torch.manual_seed(4)
+    attention = Attention(32, 2, (7, 7), window=7).to(dtype)
+    with torch.no_grad():
+        for table in (attention.rel_pos_h, attention.rel_pos_w):
+            table.normal_()
+    qkv = torch.randn(3, 49 + spare_keys(49, dtype), 96, dtype=dtype)
+    with torch.inference_mode():
+        whole = attention._attend(qkv, (7, 7))
+        for filled in ((7, 3), (2, 7), (2, 3)):
+            expected = filled_tokens(whole, (7, 7), filled)
+            torch.testing.assert_close(attention._attend(qkv, (7, 7), filled), expected, **({"rtol": 1e-12, "atol": 1e-12} if dtype == torch.float64 else {}))
 
 
 @pytest.mark.parametrize(
@@ -301,10 +327,11 @@ def test_window_padding_with_the_bias_equals_projecting_zero_tokens():
     qkv = torch.nn.Linear(8, 24).double()
     x = torch.randn(1, 64, 64, 8, dtype=torch.float64)
     with torch.no_grad():
-        padded_input, _ = window_partition(x, 14)
-        expected = qkv(padded_input)
-        got, _ = window_partition(qkv(x), 14, fill=qkv.bias)
-    torch.testing.assert_close(got, expected, rtol=1e-12, atol=1e-12)
+        expected = [qkv(windows) for windows, _ in window_partition(x, 14)]
+        got = [windows for windows, _ in window_partition(qkv(x), 14, fill=qkv.bias)]
+    assert len(got) == len(expected) == 4
+    for windows, projected in zip(got, expected):
+        torch.testing.assert_close(windows, projected, rtol=1e-12, atol=1e-12)
 
 
 @pytest.mark.parametrize("batch, grid", [(1, 40), (6, 14)], ids=["global", "windows"])

@@ -30,12 +30,13 @@ def offset_tables(size: tuple[int, int], rel_pos_h: torch.Tensor, rel_pos_w: tor
 
 
 def rel_pos_terms(
-    q: torch.Tensor, rel_pos_h: torch.Tensor, rel_pos_w: torch.Tensor, size: tuple[int, int]
+    q: torch.Tensor, rel_pos_h: torch.Tensor, rel_pos_w: torch.Tensor, size: tuple[int, int], keys: tuple[int, int] | None = None
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """The two factors of the decomposed relative-position bias (MViTv2/SAM), per query on its grid.
 
-    For queries q (B, heads, h*w, C), unscaled, returns rel_h (B, heads, h, w, h) and rel_w
-    (B, heads, h, w, w) with bias[i, j] = rel_h[i, row(j)] + rel_w[i, col(j)], that is
+    For queries q (B, heads, rows*cols, C), unscaled, on the top-left `size` = (rows, cols) of a key
+    grid `keys` = (h, w) (the same grid by default), returns rel_h (B, heads, rows, cols, h) and
+    rel_w (B, heads, rows, cols, w) with bias[i, j] = rel_h[i, row(j)] + rel_w[i, col(j)], that is
     q_i . R_h[row(i) - row(j)] + q_i . R_w[col(i) - col(j)].
 
     Both are strided views of one product of q with every table row (`offset_tables`): query i
@@ -43,17 +44,18 @@ def rel_pos_terms(
     and q is not permuted. For a windowed bf16 block this builds the mask about 1 ms sooner (3.9
     against 4.9 ms, paired runs); for a global one it costs the same.
     """
-    h, w = size
+    rows, cols = size
+    h, w = keys or size
     batch, heads, length, channels = q.shape
-    tables = offset_tables(size, rel_pos_h, rel_pos_w).to(q.dtype)
+    tables = offset_tables((h, w), rel_pos_h, rel_pos_w).to(q.dtype)
     width = tables.shape[0]
     # q head by head (a view of the qkv projection's output) against both tables in one product:
     # products[head, b * length + i, o] = q_i . tables[o]
     products = torch.bmm(q.transpose(0, 1).reshape(heads, batch * length, channels), tables.T.expand(heads, -1, -1))
     per_batch, per_head = length * width, batch * length * width
-    # rel_h[.., r, c, r'] = products[.., r * w + c, (h - 1 - r) + r']: one row further, one offset back
-    rel_h = products.as_strided((batch, heads, h, w, h), (per_batch, per_head, w * width - 1, width, 1), h - 1)
-    rel_w = products.as_strided((batch, heads, h, w, w), (per_batch, per_head, w * width, width - 1, 1), 2 * h - 1 + w - 1)
+    # rel_h[.., r, c, r'] = products[.., r * cols + c, (h - 1 - r) + r']: one row further, one offset back
+    rel_h = products.as_strided((batch, heads, rows, cols, h), (per_batch, per_head, cols * width - 1, width, 1), h - 1)
+    rel_w = products.as_strided((batch, heads, rows, cols, w), (per_batch, per_head, cols * width, width - 1, 1), 2 * h - 1 + w - 1)
     return rel_h, rel_w
 
 
@@ -83,22 +85,23 @@ FOLD_MIN_LENGTH = 1024
 
 def masked_attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, rel_h: torch.Tensor, rel_w: torch.Tensor) -> torch.Tensor:
     """The bias as an additive mask; for long sequences built a chunk of grid rows at a time into
-    one buffer. Keys after the grid's h * w (`spare_keys`) are masked out. A window's mask is
+    one buffer. Keys after the key grid's h * w (`spare_keys`) are masked out. A window's mask is
     small, and its single call's token-major output is returned as it is (copying it cost 0.6 ms
     per block)."""
-    h, w = rel_h.shape[-3], rel_h.shape[-2]
+    h, w = rel_h.shape[-1], rel_w.shape[-1]
+    query_rows, query_cols = rel_h.shape[-3], rel_h.shape[-2]
     spare = k.shape[-2] - h * w
     code = None if q.dtype == torch.float32 else mask_code(h, w, spare, q.dtype, q.device)
     if q.shape[-2] <= QUERY_CHUNK:
         return F.scaled_dot_product_attention(q, k, v, attn_mask=_bias(rel_h, rel_w, code, spare))
     out = torch.empty_like(q)
-    chunk = max(1, QUERY_CHUNK // w)
-    buffer = _mask_buffer(rel_h, chunk, spare) if code is None else None
-    for top in range(0, h, chunk):
-        rows = slice(top, min(top + chunk, h))
+    chunk = max(1, QUERY_CHUNK // query_cols)
+    buffer = _mask_buffer(rel_h, rel_w, chunk, spare) if code is None else None
+    for top in range(0, query_rows, chunk):
+        rows = slice(top, min(top + chunk, query_rows))
         into = buffer[..., : rows.stop - rows.start, :, :] if buffer is not None else None
         bias = _bias(rel_h[..., rows, :, :], rel_w[..., rows, :, :], code, spare, into)
-        queries = slice(rows.start * w, rows.stop * w)
+        queries = slice(rows.start * query_cols, rows.stop * query_cols)
         out[..., queries, :] = F.scaled_dot_product_attention(q[..., queries, :], k, v, attn_mask=bias)
     return out
 
@@ -112,18 +115,19 @@ def spare_keys(tokens: int, dtype: torch.dtype) -> int:
     return 0 if dtype in (torch.float32, torch.float64) else -tokens % 16
 
 
-def _mask_buffer(rel_h: torch.Tensor, rows: int, spare: int) -> torch.Tensor:
-    """(..., rows, w, h * w + spare) for the float32 mask of `rows` grid rows of queries, its
-    spare keys' columns already -inf."""
-    h, w = rel_h.shape[-1], rel_h.shape[-2]
-    buffer = rel_h.new_empty((*rel_h.shape[:-3], rows, w, h * w + spare))
+def _mask_buffer(rel_h: torch.Tensor, rel_w: torch.Tensor, rows: int, spare: int) -> torch.Tensor:
+    """(..., rows, query columns, h * w + spare) for the float32 mask of `rows` grid rows of
+    queries against an h x w grid of keys, its spare keys' columns already -inf."""
+    h, w = rel_h.shape[-1], rel_w.shape[-1]
+    buffer = rel_h.new_empty((*rel_h.shape[:-3], rows, rel_h.shape[-2], h * w + spare))
     buffer[..., h * w :] = float("-inf")
     return buffer
 
 
 def _bias(rel_h: torch.Tensor, rel_w: torch.Tensor, code: torch.Tensor | None, spare: int, out: torch.Tensor | None = None) -> torch.Tensor:
-    """bias[i, j] = rel_h[i, row(j)] + rel_w[i, col(j)] as an (..., queries, h * w + spare) mask,
-    from the factors on the queries' grid (`rel_pos_terms`), -inf for the spare keys.
+    """bias[i, j] = rel_h[i, row(j)] + rel_w[i, col(j)] as an (..., queries, h * w + spare) mask for
+    an h x w grid of keys, from the factors on the queries' grid (`rel_pos_terms`), -inf for the
+    spare keys.
 
     In float32 a broadcast sum (into `out` when given); in bf16/fp16 that broadcast is ten times
     slower than the same sum as a product with the keys' `mask_code`, which gives identical bits
@@ -133,7 +137,7 @@ def _bias(rel_h: torch.Tensor, rel_w: torch.Tensor, code: torch.Tensor | None, s
     if code is not None:
         selector = rel_h.new_tensor(_SELECTOR).expand(*rel_h.shape[:-1], len(_SELECTOR))
         return torch.cat([rel_h, rel_w, selector], dim=-1).flatten(-3, -2) @ code.T
-    out = _mask_buffer(rel_h, rel_h.shape[-3], spare) if out is None else out
+    out = _mask_buffer(rel_h, rel_w, rel_h.shape[-3], spare) if out is None else out
     torch.add(rel_h[..., :, None], rel_w[..., None, :], out=out[..., : h * w].unflatten(-1, (h, w)))
     return out.flatten(-3, -2)
 
@@ -200,17 +204,21 @@ def folded_attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, rel_h: t
     k_folded[..., dim:] = position_code(rows, cols, q.dtype, q.device).view(rows, cols, -1) * dim**0.5
     v_padded = v.new_zeros((*lead, rows, cols, width))
     parts = []
-    for top in range(0, h, rows):
-        q_grid[..., dim : dim + rows] = rel_h[..., top : top + rows]
-        for left in range(0, w, cols):
+    # Quadrants in turn around the grid, so that each one after the first shares its rows or its
+    # columns with the one before and only the other half of q's fold is rewritten.
+    order = [(0, 0), (0, cols), (rows, cols), (rows, 0)] if quadrants else [(0, 0)]
+    for i, (top, left) in enumerate(order):
+        if i == 0 or top != order[i - 1][0]:
+            q_grid[..., dim : dim + rows] = rel_h[..., top : top + rows]
+        if i == 0 or left != order[i - 1][1]:
             q_grid[..., dim + rows :] = rel_w[..., left : left + cols]
-            k_folded[..., :dim] = k_grid[..., top : top + rows, left : left + cols, :]
-            v_padded[..., :dim] = v_grid[..., top : top + rows, left : left + cols, :]
-            keys, values = k_folded.flatten(-3, -2), v_padded.flatten(-3, -2)
-            if not quadrants:  # the whole grid at once
-                return F.scaled_dot_product_attention(q_folded, keys, values, scale=dim**-0.5)[..., :dim]
-            out, log_sum = _FUSED_CPU_ATTENTION(q_folded, keys, values, scale=dim**-0.5)[:2]
-            parts.append((out[..., :dim], log_sum))
+        k_folded[..., :dim] = k_grid[..., top : top + rows, left : left + cols, :]
+        v_padded[..., :dim] = v_grid[..., top : top + rows, left : left + cols, :]
+        keys, values = k_folded.flatten(-3, -2), v_padded.flatten(-3, -2)
+        if not quadrants:  # the whole grid at once
+            return F.scaled_dot_product_attention(q_folded, keys, values, scale=dim**-0.5)[..., :dim]
+        out, log_sum = _FUSED_CPU_ATTENTION(q_folded, keys, values, scale=dim**-0.5)[:2]
+        parts.append((out[..., :dim], log_sum))
     return _merge_softmaxes(parts)
 
 
@@ -258,88 +266,95 @@ class Attention(nn.Module):
             # The padded tokens are zeros, so their q, k, v are the qkv bias: fill them in
             # directly rather than running the projection on them.
             grid = (self.window, self.window)
-            qkv, padded = window_partition(qkv, self.window, fill=self.qkv.bias, spare=spare_keys(self.window**2, qkv.dtype))
-            out = window_unpartition(self._attend(qkv, grid), self.window, padded, (h, w))
+            groups = window_partition(qkv, self.window, fill=self.qkv.bias, spare=spare_keys(self.window**2, qkv.dtype))
+            out = window_unpartition([self._attend(windows, grid, filled) for windows, filled in groups], self.window, (h, w))
         else:
             out = self._attend(qkv.flatten(1, 2), (h, w)).view(batch, h, w, -1)
         return linear(out, self.proj.weight, self.proj.bias, residual=residual)
 
-    def _attend(self, qkv: torch.Tensor, grid: tuple[int, int]) -> torch.Tensor:
-        """(B, tokens, 3C) projections of a grid's tokens, then of any spare keys -> (B, grid
-        tokens, C)."""
+    def _attend(self, qkv: torch.Tensor, grid: tuple[int, int], queries: tuple[int, int] | None = None) -> torch.Tensor:
+        """(B, tokens, 3C) projections of a grid's tokens, then of any spare keys -> (B, queries,
+        C) for the queries on the grid's top-left `queries` = (rows, cols), all by default.
+
+        Only the tokens inside the image are asked: a padded token's output is dropped, so the
+        last windows of a row or column attend from their filled part only (per bf16 block of
+        25 windows, 4900 -> 4096 queries), while every key, padded or not, is attended to."""
         batch, tokens, _ = qkv.shape
         q, k, v = qkv.view(batch, tokens, 3, self.num_heads, -1).permute(2, 0, 3, 1, 4).unbind(0)
-        q = q[..., : grid[0] * grid[1], :]
-        rel_h, rel_w = rel_pos_terms(q, self.rel_pos_h, self.rel_pos_w, grid)
+        queries = queries or grid
+        q = filled_tokens(q, grid, queries)
+        rel_h, rel_w = rel_pos_terms(q, self.rel_pos_h, self.rel_pos_w, queries, grid)
         out = biased_attention(q, k, v, rel_h, rel_w)
         return out.transpose(1, 2).reshape(batch, q.shape[-2], -1)
 
 
-def _pieces(size: int, window: int) -> list[tuple[slice, slice, int]]:
-    """Along one axis: (grid slice, window-index slice, rows per window) for the run of whole
-    windows and for the last, partly padded window."""
+def filled_tokens(tokens: torch.Tensor, grid: tuple[int, int], filled: tuple[int, int]) -> torch.Tensor:
+    """(..., tokens, C) of a grid laid out row-major, any after the grid's dropped -> (..., rows *
+    cols, C) of its top-left `filled` = (rows, cols): a view where they are a prefix, else a copy."""
+    rows, cols = filled
+    return tokens[..., : grid[0] * grid[1], :].unflatten(-2, grid)[..., :rows, :cols, :].flatten(-3, -2)
+
+
+def _pieces(size: int, window: int) -> list[tuple[slice, int]]:
+    """Along one axis: (grid slice, positions filled per window) for the run of whole windows and
+    for the last, partly padded window."""
     whole, rest = divmod(size, window)
     pieces = []
     if whole:
-        pieces.append((slice(0, whole * window), slice(0, whole), window))
+        pieces.append((slice(0, whole * window), window))
     if rest:
-        pieces.append((slice(whole * window, size), slice(whole, whole + 1), rest))
+        pieces.append((slice(whole * window, size), rest))
     return pieces
 
 
-def _window_grid(windows: torch.Tensor, batch: int, blocks: tuple[int, int], window: int) -> torch.Tensor:
-    """(B * n_windows, window * window, C) windows as a (B, rows of windows, window, cols of
-    windows, window, C) view: the padded grid, indexable piece by piece without copying."""
-    return windows.view(batch, blocks[0], blocks[1], window, window, -1).permute(0, 1, 3, 2, 4, 5)
-
-
-def _matching_pieces(x: torch.Tensor, grid: torch.Tensor, size: tuple[int, int], window: int) -> list[tuple[torch.Tensor, torch.Tensor]]:
-    """Views of the same tokens, as (B, H, W, C) pieces of `x` and as pieces of the window grid,
-    in matching shapes."""
+def _grid_pieces(x: torch.Tensor, window: int) -> list[tuple[torch.Tensor, tuple[int, int]]]:
+    """The (B, H, W, C) grid's windows in groups that it fills alike (the whole windows, those
+    across its right edge, across its bottom edge, the corner): each group's tokens as a (B,
+    rows of windows, rows filled, cols of windows, cols filled, C) view, with (rows, cols) filled."""
     batch, channels = x.shape[0], x.shape[-1]
-    pairs = []
-    for rows, row_blocks, row_len in _pieces(size[0], window):
-        for cols, col_blocks, col_len in _pieces(size[1], window):
-            shape = (batch, row_blocks.stop - row_blocks.start, row_len, col_blocks.stop - col_blocks.start, col_len, channels)
-            pairs.append((x[:, rows, cols].view(shape), grid[:, row_blocks, :row_len, col_blocks, :col_len]))
-    return pairs
+    groups = []
+    for rows, row_len in _pieces(x.shape[1], window):
+        for cols, col_len in _pieces(x.shape[2], window):
+            shape = (batch, (rows.stop - rows.start) // row_len, row_len, (cols.stop - cols.start) // col_len, col_len, channels)
+            groups.append((x[:, rows, cols].view(shape), (row_len, col_len)))
+    return groups
 
 
-def window_partition(x: torch.Tensor, window: int, fill: torch.Tensor | None = None, spare: int = 0) -> tuple[torch.Tensor, tuple[int, int]]:
-    """Split (B, H, W, C) into windows of tokens, (B * n_windows, window * window + spare, C):
-    each window's tokens in row-major order, then `spare` zero rows (see `spare_keys`). H and W
-    are padded up to a multiple of `window` with zeros or the per-channel `fill`; the padded
-    tokens are attended to, exactly as in the released model.
+def window_partition(x: torch.Tensor, window: int, fill: torch.Tensor | None = None, spare: int = 0) -> list[tuple[torch.Tensor, tuple[int, int]]]:
+    """Split (B, H, W, C) into windows of tokens, one group per way the grid fills them
+    (`_grid_pieces`): each group (B * n_windows, window * window + spare, C), each window's tokens
+    in row-major order, then `spare` zero rows (see `spare_keys`), with the (rows, cols) of it
+    that the grid fills. The rest is padding, zeros or the per-channel `fill`; the padded tokens
+    are attended to, exactly as in the released model.
 
     Each token is written once, straight into its window (padding the grid first and then
     permuting it cost three passes: 2.6 against 1.0 ms per bf16 block of 2304 channels).
     """
-    batch, h, w, c = x.shape
-    blocks = (-(-h // window), -(-w // window))
-    windows = x.new_empty((batch * blocks[0] * blocks[1], window * window + spare, c))
-    windows[:, window * window :] = 0
-    grid = _window_grid(windows[:, : window * window], batch, blocks, window)
-    for tokens, in_windows in _matching_pieces(x, grid, (h, w), window):
-        in_windows.copy_(tokens)
     pad = torch.zeros((), dtype=x.dtype, device=x.device) if fill is None else fill.to(x.dtype)
-    if h % window:
-        grid[:, -1, h % window :] = pad
-    if w % window:
-        grid[:, :, :, -1, w % window :] = pad
-    return windows, (blocks[0] * window, blocks[1] * window)
+    groups = []
+    for tokens, (rows, cols) in _grid_pieces(x, window):
+        batch, row_windows, _, col_windows, _, channels = tokens.shape
+        windows = x.new_empty((batch * row_windows * col_windows, window * window + spare, channels))
+        windows[:, window * window :] = 0
+        grid = windows[:, : window * window].view(batch, row_windows, col_windows, window, window, channels)
+        grid[..., :rows, :cols, :] = tokens.permute(0, 1, 3, 2, 4, 5)
+        grid[..., rows:, :, :] = pad
+        grid[..., :rows, cols:, :] = pad
+        groups.append((windows, (rows, cols)))
+    return groups
 
 
-def window_unpartition(windows: torch.Tensor, window: int, padded: tuple[int, int], size: tuple[int, int]) -> torch.Tensor:
-    """Inverse of `window_partition` for (B * n_windows, window * window, C), dropping the
-    padding: returned contiguous, each token copied once (a strided result made the next linear
-    layer broadcast its weight over 64 rows and run as a batched product, 0.2 s per image)."""
-    h, w = size
-    blocks = (padded[0] // window, padded[1] // window)
-    batch = windows.shape[0] // (blocks[0] * blocks[1])
-    grid = _window_grid(windows, batch, blocks, window)
-    x = windows.new_empty((batch, h, w, windows.shape[-1]))
-    for tokens, in_windows in _matching_pieces(x, grid, size, window):
-        tokens.copy_(in_windows)
+def window_unpartition(groups: list[torch.Tensor], window: int, size: tuple[int, int]) -> torch.Tensor:
+    """(B, H, W, C) from the filled tokens of each group of windows of `window_partition`, each
+    (B * n_windows, rows * cols, C): returned contiguous, each token copied once (a strided result
+    made the next linear layer broadcast its weight over 64 rows and run as a batched product,
+    0.2 s per image)."""
+    first = groups[0]
+    windows = sum(group.shape[0] for group in groups)
+    batch = windows // (-(-size[0] // window) * -(-size[1] // window))
+    x = first.new_empty((batch, *size, first.shape[-1]))
+    for (tokens, (rows, cols)), group in zip(_grid_pieces(x, window), groups):
+        tokens.copy_(group.view(batch, tokens.shape[1], tokens.shape[3], rows, cols, -1).permute(0, 1, 3, 2, 4, 5))
     return x
 
 
