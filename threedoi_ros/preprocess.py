@@ -42,7 +42,8 @@ def image_to_input(rgb: np.ndarray, device: torch.device) -> torch.Tensor:
         x = F.interpolate(x, size=(MODEL_HEIGHT, MODEL_WIDTH), mode="bilinear", align_corners=False)
     mean = torch.tensor(IMAGENET_MEAN, device=device)[:, None, None] * 255.0
     std = torch.tensor(IMAGENET_STD, device=device)[:, None, None] * 255.0
-    out = x.new_zeros((1, 3, MODEL_WIDTH, MODEL_WIDTH))
+    out = x.new_empty((1, 3, MODEL_WIDTH, MODEL_WIDTH))
+    out[..., MODEL_HEIGHT:, :] = 0
     torch.sub(x, mean, out=out[..., :MODEL_HEIGHT, :]).div_(std)
     return out
 

@@ -383,11 +383,13 @@ class PatchEmbed(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """The strided convolution as one matrix product over the patches laid out as rows: the
-        same sums (fp32 differs by reordering only), 21 -> 3 ms in bf16 and 31 -> 17 ms in fp32."""
+        same sums (fp32 differs by reordering only), 21 -> 3 ms in bf16 and 31 -> 17 ms in fp32.
+        The patches are cast to the weights' dtype as they are laid out, in the same pass."""
         batch, channels, height, width = x.shape
         p = self.proj.kernel_size[0]
         rows, cols = height // p, width // p
-        patches = x.reshape(batch, channels, rows, p, cols, p).permute(0, 2, 4, 1, 3, 5).reshape(batch, rows, cols, channels * p * p)
+        laid_out = x.reshape(batch, channels, rows, p, cols, p).permute(0, 2, 4, 1, 3, 5)
+        patches = torch.empty(laid_out.shape, dtype=self.proj.weight.dtype, device=x.device).copy_(laid_out).flatten(3)
         return linear(patches, self.proj.weight.flatten(1), self.proj.bias)
 
 
@@ -431,18 +433,25 @@ class ImageEncoderViT(nn.Module):
         on the rows above (for ViT-B 56 of 64 token rows and 20 of 25 windows in blocks 0 and 1).
         """
         rows = self._rows_with_content(content_rows)
-        dtype = self.patch_embed.proj.weight.dtype
-        tokens = self.patch_embed(x[..., : rows * self.config.patch_size, :].to(dtype)) + self.pos_embed[:, :rows]
+        tokens = self.patch_embed(x[..., : rows * self.config.patch_size, :]) + self.pos_embed[:, :rows]
         for block in self.blocks[: self._first_global]:
             tokens = block(tokens)
         if rows < self.config.grid_size:
             tokens = torch.cat([tokens, self._padding_rows(rows).expand(x.shape[0], -1, -1, -1)], dim=1)
         for block in self.blocks[self._first_global :]:
             tokens = block(tokens)
-        tokens = tokens.permute(0, 3, 1, 2)
-        for layer in self.neck:
-            tokens = layer(tokens.to(layer.weight.dtype))
-        return tokens
+        return self._neck(tokens)
+
+    def _neck(self, tokens: torch.Tensor) -> torch.Tensor:
+        """(B, H, W, C) tokens -> (B, 256, H, W), computed channels-last: the 1x1 convolution is a
+        matrix product over the tokens and each LayerNorm2d a layer norm over the last axis, one
+        pass instead of seven elementwise ones (the neck 7.2 -> 4.6 ms in bf16, 35 -> 31 ms in
+        float32, paired runs). The result is an
+        NCHW view of channels-last memory, which the decoders read token-major without a copy."""
+        reduce, norm1, conv, norm2 = self.neck
+        x = _channel_norm(linear(tokens, reduce.weight.flatten(1), None), norm1)
+        x = conv(x.permute(0, 3, 1, 2).to(conv.weight.dtype)).permute(0, 2, 3, 1)
+        return _channel_norm(x, norm2).permute(0, 3, 1, 2)
 
     def _rows_with_content(self, content_rows: int | None) -> int:
         """Token rows down to the end of the last row of windows holding any of the image's
@@ -469,6 +478,11 @@ class ImageEncoderViT(nn.Module):
                 tokens = block(tokens)
             self._padding_cache = (key, tokens)
         return self._padding_cache[1]
+
+
+def _channel_norm(x: torch.Tensor, norm: LayerNorm2d) -> torch.Tensor:
+    """LayerNorm2d's arithmetic on channels-last (..., C) tokens, its statistics in at least float32."""
+    return F.layer_norm(x.to(torch.promote_types(x.dtype, torch.float32)), norm.weight.shape, norm.weight, norm.bias, norm.eps)
 
 
 def set_compute_dtype(encoder: ImageEncoderViT, dtype: torch.dtype) -> None:

@@ -40,7 +40,7 @@ def _onednn_bf16_linear() -> bool:
 _HAS_ONEDNN_LINEAR = _onednn_bf16_linear()
 
 
-def linear(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor, act: nn.Module | None = None, residual: torch.Tensor | None = None, fuse_float32: bool = False) -> torch.Tensor:
+def linear(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None, act: nn.Module | None = None, residual: torch.Tensor | None = None, fuse_float32: bool = False) -> torch.Tensor:
     """act(x W^T + b), plus `residual` when given, in the weight's dtype, for a (out, in) weight
     as nn.Linear stores it.
 

@@ -56,12 +56,14 @@ class MaskDecoder(nn.Module):
         for name, classes in PROPERTY_HEADS.items() if properties else ():
             self.add_module(name, MLP(transformer_dim, transformer_dim, classes, 3))
 
-    def image_tokens(self, image_embedding: torch.Tensor, image_pe: torch.Tensor, dense_prompt: torch.Tensor) -> ImageTokens:
-        """image_embedding (1, C, h, w), image_pe (1, C, h, w), dense (1, C, h, w) -> what every
-        prompt on this image shares, in the dtype of the decoder's weights (float32, or bf16/fp16
-        on the fast path). Computed once per image (`ThreeDOINet.encode`)."""
+    def image_tokens(self, image_embedding: torch.Tensor, image_pe: torch.Tensor, dense_prompt: torch.Tensor | None = None) -> ImageTokens:
+        """image_embedding (1, C, h, w), image_pe (1, C, h, w), dense (1, C, h, w), none for the
+        depth decoder, which has no dense prompt -> what every prompt on this image shares, in the
+        dtype of the decoder's weights (float32, or bf16/fp16 on the fast path). Computed once
+        per image (`ThreeDOINet.encode`)."""
         dtype = self.iou_token.weight.dtype  # the transformer's
-        return self.transformer.image_tokens((image_embedding + dense_prompt).to(dtype), image_pe.to(dtype))
+        image = image_embedding if dense_prompt is None else image_embedding + dense_prompt
+        return self.transformer.image_tokens(image.to(dtype), image_pe.to(dtype))
 
     def forward(self, image: ImageTokens, sparse_prompt: torch.Tensor, rows: int | None = None) -> DecoderOutput:
         """One image's tokens (`image_tokens`) and N prompts' sparse embeddings (N, T, C).

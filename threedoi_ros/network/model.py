@@ -70,7 +70,7 @@ class ThreeDOINet(nn.Module):
         """(1, 196, 256) low-resolution relative depth (the rows the model frame reads), prompted by
         the learned depth query."""
         sparse = self.depth_query.weight.unsqueeze(0)
-        image = self.depth_decoder.image_tokens(context.embedding, context.positions, torch.zeros_like(context.embedding))
+        image = self.depth_decoder.image_tokens(context.embedding, context.positions)
         return self.depth_decoder(image, sparse, rows=LOW_RES_ROWS_USED).low_res_logits
 
     def decode_queries(self, context: ImageContext, points: torch.Tensor) -> QueryOutputs:
