@@ -444,14 +444,14 @@ class ImageEncoderViT(nn.Module):
 
     def _neck(self, tokens: torch.Tensor) -> torch.Tensor:
         """(B, H, W, C) tokens -> (B, 256, H, W), computed channels-last: the 1x1 convolution is a
-        matrix product over the tokens and each LayerNorm2d a layer norm over the last axis, one
-        pass instead of seven elementwise ones (the neck 7.2 -> 4.6 ms in bf16, 35 -> 31 ms in
-        float32, paired runs). The result is an
-        NCHW view of channels-last memory, which the decoders read token-major without a copy."""
+        matrix product over the tokens and each LayerNorm2d a layer norm over the last axis, in
+        its float32 weights (the neck 7.2 -> 4.6 ms in bf16, 35 -> 31 ms in float32, paired runs).
+        The result is an NCHW view of channels-last memory, which the decoders read token-major
+        without a copy."""
         reduce, norm1, conv, norm2 = self.neck
-        x = _channel_norm(linear(tokens, reduce.weight.flatten(1), None), norm1)
+        x = norm1.channels_last(linear(tokens, reduce.weight.flatten(1), None))
         x = conv(x.permute(0, 3, 1, 2).to(conv.weight.dtype)).permute(0, 2, 3, 1)
-        return _channel_norm(x, norm2).permute(0, 3, 1, 2)
+        return norm2.channels_last(x).permute(0, 3, 1, 2)
 
     def _rows_with_content(self, content_rows: int | None) -> int:
         """Token rows down to the end of the last row of windows holding any of the image's
@@ -478,11 +478,6 @@ class ImageEncoderViT(nn.Module):
                 tokens = block(tokens)
             self._padding_cache = (key, tokens)
         return self._padding_cache[1]
-
-
-def _channel_norm(x: torch.Tensor, norm: LayerNorm2d) -> torch.Tensor:
-    """LayerNorm2d's arithmetic on channels-last (..., C) tokens, its statistics in at least float32."""
-    return F.layer_norm(x.to(torch.promote_types(x.dtype, torch.float32)), norm.weight.shape, norm.weight, norm.bias, norm.eps)
 
 
 def set_compute_dtype(encoder: ImageEncoderViT, dtype: torch.dtype) -> None:

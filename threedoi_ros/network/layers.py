@@ -23,6 +23,11 @@ class LayerNorm2d(nn.Module):
         x = (x - mean) / torch.sqrt(var + self.eps)
         return self.weight[:, None, None] * x + self.bias[:, None, None]
 
+    def channels_last(self, x: torch.Tensor) -> torch.Tensor:
+        """The same normalisation of channels-last (..., C) tokens, in the weights' dtype: one
+        layer norm over the last axis instead of the seven elementwise passes above."""
+        return F.layer_norm(x.to(self.weight.dtype), self.weight.shape, self.weight, self.bias, self.eps)
+
 
 # oneDNN's names for the activations it can run as the epilogue of a matrix product
 _EPILOGUES = {nn.GELU: ("gelu", "none"), nn.ReLU: ("relu", "")}

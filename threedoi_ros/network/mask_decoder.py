@@ -10,7 +10,6 @@ from dataclasses import dataclass
 
 import torch
 from torch import nn
-from torch.nn import functional as F
 
 from .layers import MLP, LayerNorm2d, linear
 from .transformer import ImageTokens, TwoWayTransformer
@@ -109,7 +108,7 @@ class MaskDecoder(nn.Module):
         out = keys.new_empty((n, h * w, 16))  # per token: (a, b, c, d) offsets of its 4x4 pixels
         for i in range(n):
             y = linear(tokens[i], w1.T, b1, fuse_float32=True).view(-1, up1.weight.shape[1])  # rows: (token, a, b)
-            y = act1(F.layer_norm(y, norm.weight.shape, norm.weight, norm.bias, norm.eps))
+            y = act1(norm.channels_last(y))
             z = linear(y, w2.T, b2, act2, fuse_float32=True).view(-1, up2.weight.shape[1])  # rows: (token, a, b, c, d)
             out[i] = (z @ hyper[i]).view(h * w, 16)
         logits = out.view(n, h, w, 2, 2, 2, 2)  # pixel (4y + 2a + c, 4x + 2b + d) is [y, x, a, b, c, d]
