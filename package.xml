@@ -11,6 +11,9 @@
   <maintainer email="threedoi-ros@example.com">threedoi_ros developers</maintainer>
   <license>MIT</license>
 
+  <!-- setup.py builds the AMX attention kernel (threedoi_ros/network/csrc) against torch's headers -->
+  <build_depend>python3-torch</build_depend>
+
   <exec_depend>rclpy</exec_depend>
   <exec_depend>sensor_msgs</exec_depend>
   <exec_depend>geometry_msgs</exec_depend>

@@ -9,6 +9,8 @@ from dataclasses import dataclass
 
 import torch
 
+from .network import amx_attention
+
 DEVICES = ("cpu", "cuda", "auto")
 PRECISIONS = ("auto", "fp32", "bf16", "fp16")
 DTYPES = {"fp32": torch.float32, "bf16": torch.bfloat16, "fp16": torch.float16}
@@ -98,7 +100,11 @@ class Runtime:
     def describe(self) -> str:
         path = "exact" if self.precision == "fp32" else "fast"
         unit = " on AMX" if self.device.type == "cpu" and self.precision == "bf16" and cpu_has_amx_bf16() else ""
-        return f"{self.device.type}, {self.precision}{unit} ({path} path), {self.threads} threads"
+        text = f"{self.device.type}, {self.precision}{unit} ({path} path), {self.threads} threads"
+        if self.device.type == "cpu" and self.precision == "bf16":
+            kernel = amx_attention.status()
+            text += ", global attention: " + ("the AMX kernel" if kernel == "loaded" else f"torch's fused kernel (AMX kernel {kernel})")
+        return text
 
 
 def configure(device: str = "cpu", precision: str = "auto", threads: int | None = None) -> Runtime:

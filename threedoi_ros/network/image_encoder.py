@@ -12,6 +12,7 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
+from . import amx_attention
 from .config import EncoderConfig
 from .layers import LayerNorm2d, MLPBlock, linear
 
@@ -69,10 +70,13 @@ def biased_attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, rel_h: t
 
     Exact forms; which is faster depends on the arithmetic and the length (measured on AMX, per
     block: global fp32 masked 0.38 s, folded 0.61 s; global bf16 masked 0.19 s, folded 0.12 s,
-    folded by quadrants 0.11 s; 14x14 windows bf16 masked 17 ms, folded 30 ms). Folding by
-    quadrants needs the CPU kernel's log-sum-exp and a grid of even sides.
+    folded by quadrants 0.11 s, the package's AMX kernel 0.10 s; 14x14 windows bf16 masked 17 ms,
+    folded 30 ms, the AMX kernel no faster than the mask). Folding by quadrants needs the CPU
+    kernel's log-sum-exp and a grid of even sides.
     """
     if q.dtype != torch.float32 and q.shape[-2] > FOLD_MIN_LENGTH:
+        if amx_attention.applies(q, rel_h, rel_w):
+            return amx_attention.biased_attention(q, k, v, rel_h, rel_w)
         quadrants = q.device.type == "cpu" and _FUSED_CPU_ATTENTION is not None and rel_h.shape[-1] % 2 == 0 and rel_w.shape[-1] % 2 == 0
         return folded_attention(q, k, v, rel_h, rel_w, quadrants)
     return masked_attention(q, k, v, rel_h, rel_w)

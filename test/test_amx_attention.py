@@ -1,0 +1,108 @@
+"""The package's AMX attention kernel (threedoi_ros/network/csrc), as `scripts/setup` builds it."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from threedoi_ros.network import amx_attention
+from threedoi_ros.network.image_encoder import biased_attention, rel_pos_terms
+from threedoi_ros.runtime import configure, cpu_has_amx_bf16
+
+needs_kernel = pytest.mark.skipif(not amx_attention.available(), reason=f"AMX attention kernel {amx_attention.status()}")
+
+
+def test_kernel_is_built_and_loaded_where_the_cpu_has_amx():
+    """A set-up that skipped building the kernel fails here on an AMX machine (CI's included)."""
+    if cpu_has_amx_bf16() and torch.backends.cpu.get_cpu_capability() == "AVX512":
+        assert amx_attention.status() == "loaded"
+        assert "global attention: the AMX kernel" in configure("cpu", "bf16").describe()
+    else:
+        assert amx_attention.status().startswith("not ")
+        assert "torch's fused kernel (AMX kernel not " in configure("cpu", "bf16").describe()
+
+
+def _inputs(batch: int, heads: int, dim: int, grid: tuple[int, int], queries: tuple[int, int], scale: float = 1.5, seed: int = 0):
+    """bf16 q, k, v as views of one projection (token-major, as the encoder has them), q on the
+    top-left `queries` of the key grid, and their bias factors."""
+    torch.manual_seed(seed)
+    tokens = grid[0] * grid[1]
+    qkv = (torch.randn(batch, tokens, 3 * heads * dim) * scale).bfloat16()
+    q, k, v = qkv.view(batch, tokens, 3, heads, dim).permute(2, 0, 3, 1, 4).unbind(0)
+    q = q.unflatten(-2, grid)[..., : queries[0], : queries[1], :].flatten(-3, -2)
+    tables = (torch.randn(2 * grid[0] - 1, dim) * 0.3, torch.randn(2 * grid[1] - 1, dim) * 0.3)
+    rel_h, rel_w = rel_pos_terms(q, *tables, queries, grid)
+    return q, k, v, rel_h, rel_w
+
+
+def _softmax_in_float64(q, k, v, rel_h, rel_w):
+    bias = (rel_h.double()[..., :, None] + rel_w.double()[..., None, :]).flatten(-2).flatten(-3, -2)
+    logits = q.double() @ k.double().transpose(-1, -2) * q.shape[-1] ** -0.5 + bias
+    return torch.softmax(logits, dim=-1) @ v.double()
+
+
+@needs_kernel
+@pytest.mark.parametrize(
+    "batch, heads, dim, grid, queries",
+    [(1, 12, 64, (64, 64), (64, 64)), (4, 3, 64, (14, 14), (14, 14)), (2, 2, 64, (14, 14), (8, 14)), (2, 3, 32, (6, 10), (5, 3)), (1, 2, 96, (4, 4), (4, 4))],
+    ids=["global ViT-B", "windows", "filled part of windows", "key steps and query blocks cut short", "head of 96"],
+)
+def test_kernel_equals_the_softmax_with_the_bias_written_out(batch, heads, dim, grid, queries):
+    """Within bf16's rounding of the inputs' products and of the probabilities: no worse than a
+    few units of bf16 on outputs of order 1 (torch's fused bf16 kernel on the folded form is off
+    by twice as much on the ViT-B case)."""
+    q, k, v, rel_h, rel_w = _inputs(batch, heads, dim, grid, queries)
+    with torch.inference_mode():
+        got = amx_attention.biased_attention(q, k, v, rel_h, rel_w)
+    expected = _softmax_in_float64(q, k, v, rel_h, rel_w)
+    assert got.shape == expected.shape and got.dtype == torch.bfloat16
+    error = (got.double() - expected).abs()
+    assert error.max() < 0.04 and error.mean() < 2e-3
+    assert got.transpose(1, 2).is_contiguous()  # token-major: the heads' concatenation is a view
+
+
+@needs_kernel
+def test_kernel_rescales_when_a_later_key_raises_the_maximum():
+    """Keys whose logits grow by far more than the kernel's slack (2^12) from step to step: the
+    running reference is raised and the partial sums rescaled many times; the result is still
+    the softmax."""
+    q, k, v, rel_h, rel_w = _inputs(1, 2, 64, (16, 32), (16, 32), scale=1.0, seed=3)
+    growth = torch.linspace(0.0, 6.0, k.shape[-2]).view(1, 1, -1, 1)
+    k = (k.float() * (1.0 + growth)).bfloat16()
+    q = (q.float() * 4.0).bfloat16()
+    with torch.inference_mode():
+        got = amx_attention.biased_attention(q, k, v, rel_h, rel_w)
+    expected = _softmax_in_float64(q, k, v, rel_h, rel_w)
+    assert torch.isfinite(got).all()
+    assert (got.double() - expected).abs().max() < 0.06
+
+
+@needs_kernel
+def test_fast_global_attention_runs_the_kernel(monkeypatch):
+    """bf16 on the CPU, longer than a window, heads of a multiple of 32: the kernel, not torch's
+    fused one, and its result unchanged by the dispatch."""
+    from threedoi_ros.network import image_encoder
+
+    monkeypatch.setattr(image_encoder, "_FUSED_CPU_ATTENTION", None)  # the folded path would fail
+    q, k, v, rel_h, rel_w = _inputs(1, 2, 32, (40, 40), (40, 40))
+    with torch.inference_mode():
+        got = biased_attention(q, k, v, rel_h, rel_w)
+        direct = amx_attention.biased_attention(q, k, v, rel_h, rel_w)
+    assert torch.equal(got, direct)
+
+
+@needs_kernel
+@pytest.mark.parametrize(
+    "change, message",
+    [
+        (lambda t: [t[0].float(), *t[1:]], "expected bf16 CPU tensors"),
+        (lambda t: [t[0], t[1][..., :-2, :], *t[2:]], "q, k, v must be"),
+        (lambda t: [*t[:3], t[3][..., :-1], t[4]], "even-sided grid"),
+        (lambda t: [t[0].transpose(-1, -2).contiguous().transpose(-1, -2), *t[1:]], "last axis of every input"),
+    ],
+    ids=["float32", "k and v apart", "odd grid", "strided head axis"],
+)
+def test_kernel_names_what_is_wrong_with_its_inputs(change, message):
+    inputs = change(list(_inputs(1, 2, 32, (6, 6), (6, 6))))
+    with pytest.raises(RuntimeError, match=message):
+        amx_attention.biased_attention(*inputs)
