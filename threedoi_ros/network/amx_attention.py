@@ -59,4 +59,6 @@ def applies(q: torch.Tensor, rel_h: torch.Tensor, rel_w: torch.Tensor) -> bool:
 def biased_attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, rel_h: torch.Tensor, rel_w: torch.Tensor) -> torch.Tensor:
     """(B, heads, L, d) bf16 q and (B, heads, h * w, d) k, v with the factors of `rel_pos_terms`
     -> (B, heads, L, d), token-major in memory like the fused kernel's output."""
+    if not available():
+        raise RuntimeError(f"the AMX attention kernel is {status()}")
     return torch.ops.threedoi.biased_attention(q, k, v, rel_h, rel_w, q.shape[-1] ** -0.5)

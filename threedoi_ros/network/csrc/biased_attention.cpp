@@ -38,21 +38,27 @@ constexpr int64_t kQueries = 64;
 constexpr int64_t kKeys = 128;
 constexpr int64_t kLanes = 16;
 constexpr int64_t kVectors = kQueries / kLanes;
-// The softmax runs in log2 units, and each query's running maximum is raised only when a logit
-// exceeds it by more than kSlack: exp2(x - max) then stays below 2^12, far inside float32's
-// range, and the accumulator is rescaled a few times per block instead of at every step.
-constexpr float kSlack = 12.f;
+
+constexpr int64_t ceil_to(int64_t n, int64_t multiple) { return (n + multiple - 1) / multiple * multiple; }
+// The softmax runs in log2 units against a running reference per query, raised only when a
+// logit exceeds it by more than kSlack: exp2(x - reference) then stays below 2^64, far inside
+// float32's and bf16's range (sums of 4096 such values included), and the accumulator is
+// rescaled a few times per block instead of at every step. A step with a logit more than
+// kOverflow above the reference (the first, whose reference is -inf) is exponentiated again.
+constexpr float kSlack = 64.f;
+constexpr float kOverflow = 100.f;
 constexpr float kLog2e = 1.4426950408889634f;
 
-// 2^t: 2^floor(t) by vscalefps (which also underflows to 0 correctly) times a degree-4
-// polynomial of the fraction, relative error 2.7e-6, far below bf16's rounding of the result.
+// 2^t: 2^floor(t) by vscalefps times a degree-3 polynomial of the fraction (least squares in
+// relative error: at most 7.7e-5, fifty times below bf16's rounding of the result). The vector
+// units are the kernel's bottleneck (about 12 cycles per 16 logits), so every operation per
+// logit counts: degree 4 (2.7e-6) cost one more.
 inline __m512 exp2_fast(__m512 t) {
   const __m512 n = _mm512_roundscale_ps(t, _MM_FROUND_TO_NEG_INF | _MM_FROUND_NO_EXC);
   const __m512 f = _mm512_sub_ps(t, n);
-  __m512 p = _mm512_fmadd_ps(f, _mm512_set1_ps(0.013520603f), _mm512_set1_ps(0.052037429f));
-  p = _mm512_fmadd_ps(f, p, _mm512_set1_ps(0.241427496f));
-  p = _mm512_fmadd_ps(f, p, _mm512_set1_ps(0.693006635f));
-  p = _mm512_fmadd_ps(f, p, _mm512_set1_ps(1.000002503f));
+  __m512 p = _mm512_fmadd_ps(f, _mm512_set1_ps(0.077907167f), _mm512_set1_ps(0.226233199f));
+  p = _mm512_fmadd_ps(f, p, _mm512_set1_ps(0.695777118f));
+  p = _mm512_fmadd_ps(f, p, _mm512_set1_ps(0.999927819f));
   return _mm512_scalef_ps(p, n);
 }
 
@@ -68,12 +74,12 @@ void configure_tiles() {
   _tile_loadconfig(config);
 }
 
-// C (a_rows x 64 float32, row stride 64) = or += A (a_rows x depth bf16, row stride lda) times
-// B, packed as depth/2 rows of 64 bf16 pairs (row stride 128 bf16), in 2 x 2 blocks of 16 x 16
-// tiles; a_rows and depth are multiples of 32.
-void tile_product(const BFloat16* a, int64_t lda, int64_t a_rows, int64_t depth, const BFloat16* b, float* c, bool accumulate) {
+// The first `cols` columns of C (a_rows x 64 float32, row stride 64) = or += A (a_rows x depth
+// bf16, row stride lda) times B, packed as depth/2 rows of 64 bf16 pairs (row stride 128 bf16),
+// in 2 x 2 blocks of 16 x 16 tiles; a_rows, depth and cols are multiples of 32.
+void tile_product(const BFloat16* a, int64_t lda, int64_t a_rows, int64_t depth, const BFloat16* b, int64_t cols, float* c, bool accumulate) {
   for (int64_t row = 0; row < a_rows; row += 32) {
-    for (int64_t col = 0; col < kQueries; col += 32) {
+    for (int64_t col = 0; col < cols; col += 32) {
       float* c0 = c + row * kQueries + col;
       if (accumulate) {
         _tile_loadd(0, c0, kQueries * 4);
@@ -145,7 +151,7 @@ struct QueryBlock {
   void gather(const BFloat16* q, int64_t q_stride, const BFloat16* h_terms, const at::Tensor& rel_h_t, const BFloat16* w_terms,
               const at::Tensor& rel_w_t, int64_t first, int64_t count, int64_t grid_cols) {
     const int64_t dim = static_cast<int64_t>(packed.size()) / kQueries * 2;
-    for (int64_t t = 0; t < kVectors; ++t) {
+    for (int64_t t = 0; t < ceil_to(count, kLanes) / kLanes; ++t) {
       alignas(64) int32_t q_off[kLanes], h_off[kLanes], w_off[kLanes];
       for (int64_t lane = 0; lane < kLanes; ++lane) {
         const int64_t n = std::min(t * kLanes + lane, count - 1), m = first + n, row = m / grid_cols, col = m % grid_cols;
@@ -209,82 +215,113 @@ at::Tensor biased_attention(const at::Tensor& q, const at::Tensor& k, const at::
   // bf16 pairs (p[key, n], p[key + 1, n]) next to each other: the packed B of O^T = V^T P^T
   const __m512i interleave = _mm512_set_epi16(31, 15, 30, 14, 29, 13, 28, 12, 27, 11, 26, 10, 25, 9, 24, 8, 23, 7, 22, 6, 21, 5, 20, 4, 19,
                                               3, 18, 2, 17, 1, 16, 0);
-  const Vec log2_scale(static_cast<float>(scale) * kLog2e), slack(kSlack), zero(0.f);
+  const Vec log2_scale(static_cast<float>(scale) * kLog2e), slack(kSlack), overflow(kOverflow), zero(0.f);
+
+  // Each key's row and column on the key grid (a division per key, once per call)
+  std::vector<int32_t> key_row(keys), key_col(keys);
+  for (int64_t key = 0; key < keys; ++key) {
+    key_row[key] = static_cast<int32_t>(key / key_cols);
+    key_col[key] = static_cast<int32_t>(key % key_cols);
+  }
 
   TORCH_CHECK(tiles_granted(), "threedoi::biased_attention: Linux refused this process the AMX tile state");
   at::parallel_for(0, batch * heads * blocks, 1, [&](int64_t begin, int64_t end) {
     configure_tiles();
+    // Denormals flushed in this thread (vscalefps makes them for logits 126 below the maximum,
+    // and each costs a microcode assist); restored at the end.
+    const unsigned int csr = _mm_getcsr();
+    _mm_setcsr(csr | 0x8040);  // FTZ | DAZ
     QueryBlock block(dim, key_rows, key_cols);
-    std::vector<float> logits(kKeys * kQueries), acc(dim * kQueries);
+    std::vector<float> logits(kKeys * kQueries), acc(dim * kQueries), shifted(key_rows * kLanes);
     std::vector<BFloat16> probs(kKeys * kQueries);
     for (int64_t z = begin; z < end; ++z) {
       const int64_t bh = z / blocks, b = bh / heads, h = bh % heads;
       const int64_t first = (z % blocks) * kQueries, count = std::min(kQueries, length - first);
+      // A block cut short (a window's last 4 of 196 queries) computes 16 or 32 columns, not 64;
+      // the columns past its queries hold stale but finite values and are never stored.
+      const int64_t vectors = ceil_to(count, kLanes) / kLanes, cols = ceil_to(count, 32);
       block.gather(qd + b * q.stride(0) + h * q.stride(1) + first * q.stride(2), q.stride(2), rhd + b * rel_h.stride(0) + h * rel_h.stride(1),
                    rel_h, rwd + b * rel_w.stride(0) + h * rel_w.stride(1), rel_w, first, count, grid_cols);
       const BFloat16* key_block = kv + bh * per_head;
       const BFloat16* value_steps = key_block + steps * kKeys * dim;
       const BFloat16* packed_q = reinterpret_cast<const BFloat16*>(block.packed.data());
       Vec ref[kVectors], sum[kVectors];
-      for (int64_t t = 0; t < kVectors; ++t) {
-        ref[t] = Vec(-std::numeric_limits<float>::infinity());
-        sum[t] = zero;
-      }
+      for (int64_t t = 0; t < kVectors; ++t) ref[t] = sum[t] = zero;
       for (int64_t step = 0; step < steps; ++step) {
         const int64_t first_key = step * kKeys, step_keys = std::min(kKeys, keys - first_key);
-        tile_product(key_block + first_key * dim, dim, kKeys, dim, packed_q, logits.data(), false);
-        // Keys j and j + 1 for queries o to o + 15: their biased logits in log2 units, exponentiated
-        // against the running reference into the packed P^T and the sums; returns their maximum.
-        auto exponentiate = [&](int64_t j, int64_t t) {
-          const int64_t o = t * kLanes, key = first_key + j;
-          const float* s = logits.data() + j * kQueries + o;
-          const float* h0 = block.rel_h.data() + (key / key_cols) * kQueries + o;
-          const float* w0 = block.rel_w.data() + (key % key_cols) * kQueries + o;
-          const float* h1 = block.rel_h.data() + ((key + 1) / key_cols) * kQueries + o;
-          const float* w1 = block.rel_w.data() + ((key + 1) % key_cols) * kQueries + o;
-          const Vec x0 = at::vec::fmadd(Vec::loadu(s), log2_scale, Vec::loadu(h0) + Vec::loadu(w0));
-          const Vec x1 = at::vec::fmadd(Vec::loadu(s + kQueries), log2_scale, Vec::loadu(h1) + Vec::loadu(w1));
-          const Vec e0 = exp2_fast(x0 - ref[t]), e1 = exp2_fast(x1 - ref[t]);
-          sum[t] += e0 + e1;
-          const __m512i pair = (__m512i)_mm512_cvtne2ps_pbh(e1, e0);
-          _mm512_storeu_si512(probs.data() + j * kQueries + 2 * o, _mm512_permutexvar_epi16(interleave, pair));
-          return at::vec::maximum(x0, x1);
-        };
-        Vec top[kVectors], before[kVectors];
-        for (int64_t t = 0; t < kVectors; ++t) {
-          top[t] = ref[t];
-          before[t] = sum[t];
-        }
-        for (int64_t j = 0; j < step_keys; j += 2)
-          for (int64_t t = 0; t < kVectors; ++t) top[t] = at::vec::maximum(top[t], exponentiate(j, t));
-        // Where a logit overshot the reference by more than kSlack (always at the first step),
-        // raise it, rescale what was summed before this step, and exponentiate the step again.
-        for (int64_t t = 0; t < kVectors; ++t) {
-          const __mmask16 raise = _mm512_cmp_ps_mask(top[t], ref[t] + slack, _CMP_GT_OQ);
-          if (!raise) continue;
-          const Vec fresh = _mm512_mask_mov_ps(ref[t], raise, top[t]);
-          sum[t] = zero;
-          if (step > 0) {
-            const Vec alpha = exp2_fast(ref[t] - fresh);
-            sum[t] = before[t] * alpha;
-            for (int64_t d = 0; d < dim; ++d) {
-              float* a = acc.data() + d * kQueries + t * kLanes;
-              (Vec::loadu(a) * alpha).store(a);
-            }
+        tile_product(key_block + first_key * dim, dim, ceil_to(step_keys, 32), dim, packed_q, cols, logits.data(), false);
+        // Queries o to o + 15 against this step's keys: their biased logits in log2 units, less
+        // the reference, exponentiated into the packed P^T and added to the sums; returns their
+        // maximum (over the reference). One column of queries at a time, so that its sums and
+        // maximum stay in registers, and the reference subtracted from the step's rows of h terms
+        // once rather than from every logit.
+        auto exponentiate = [&](int64_t t) {
+          const int64_t o = t * kLanes;
+          for (int64_t r = key_row[first_key]; r <= key_row[first_key + step_keys - 1]; ++r)
+            (Vec::loadu(block.rel_h.data() + r * kQueries + o) - ref[t]).store(shifted.data() + r * kLanes);
+          const float* w_terms = block.rel_w.data() + o;
+          Vec top(-std::numeric_limits<float>::infinity()), total0 = zero, total1 = zero;
+          for (int64_t j = 0; j < step_keys; j += 2) {
+            const int64_t key = first_key + j;
+            const float* s = logits.data() + j * kQueries + o;
+            const Vec h0 = Vec::loadu(shifted.data() + key_row[key] * kLanes), h1 = Vec::loadu(shifted.data() + key_row[key + 1] * kLanes);
+            const Vec y0 = at::vec::fmadd(Vec::loadu(s), log2_scale, h0 + Vec::loadu(w_terms + key_col[key] * kQueries));
+            const Vec y1 = at::vec::fmadd(Vec::loadu(s + kQueries), log2_scale, h1 + Vec::loadu(w_terms + key_col[key + 1] * kQueries));
+            const Vec e0 = exp2_fast(y0), e1 = exp2_fast(y1);
+            total0 += e0;
+            total1 += e1;
+            const __m512i pair = (__m512i)_mm512_cvtne2ps_pbh(e1, e0);
+            _mm512_storeu_si512(probs.data() + j * kQueries + 2 * o, _mm512_permutexvar_epi16(interleave, pair));
+            top = at::vec::maximum(top, at::vec::maximum(y0, y1));
           }
-          ref[t] = fresh;
-          for (int64_t j = 0; j < step_keys; j += 2) exponentiate(j, t);
+          sum[t] = sum[t] + (total0 + total1);
+          return top;
+        };
+        // The sums and the accumulator's columns t, times alpha: a new reference for them.
+        auto rescale = [&](int64_t t, const Vec& alpha) {
+          sum[t] = sum[t] * alpha;
+          for (int64_t d = 0; d < dim; ++d) {
+            float* a = acc.data() + d * kQueries + t * kLanes;
+            (Vec::loadu(a) * alpha).store(a);
+          }
+        };
+        Vec raised[kVectors];
+        for (int64_t t = 0; t < vectors; ++t) {
+          const Vec before = sum[t], over = exponentiate(t);
+          raised[t] = ref[t];
+          if (step == 0) {
+            // The first step was a probe against 0: its maximum is the reference.
+            ref[t] = raised[t] = over;
+            sum[t] = zero;
+            exponentiate(t);
+            continue;
+          }
+          const __mmask16 raise = _mm512_cmp_ps_mask(over, slack, _CMP_GT_OQ);
+          if (!raise) continue;
+          raised[t] = _mm512_mask_add_ps(ref[t], raise, ref[t], over);
+          if (!_mm512_cmp_ps_mask(over, overflow, _CMP_GT_OQ)) continue;  // raised after the product
+          sum[t] = before;
+          rescale(t, exp2_fast(ref[t] - raised[t]));
+          ref[t] = raised[t];
+          exponentiate(t);
         }
-        // Past the last key the values are zeros, so the last step's stale rows of P^T add 0.
-        tile_product(value_steps + step * dim * kKeys, kKeys, dim, kKeys, probs.data(), acc.data(), step > 0);
+        // Past the last key the values are zeros, so the last step's stale rows of P^T add 0
+        // (the buffers start as zeros, and every value they take later is finite).
+        tile_product(value_steps + step * dim * kKeys, kKeys, dim, ceil_to(step_keys, 32), probs.data(), cols, acc.data(), step > 0);
+        for (int64_t t = 0; t < vectors; ++t) {
+          if (!_mm512_cmp_ps_mask(raised[t], ref[t], _CMP_NEQ_OQ)) continue;
+          rescale(t, exp2_fast(ref[t] - raised[t]));
+          ref[t] = raised[t];
+        }
       }
       alignas(64) float inverse[kQueries];
-      for (int64_t t = 0; t < kVectors; ++t) (Vec(1.f) / sum[t]).store(inverse + t * kLanes);
+      for (int64_t t = 0; t < vectors; ++t) (Vec(1.f) / sum[t]).store(inverse + t * kLanes);
       for (int64_t n = 0; n < count; ++n) {
         BFloat16* o = od + ((b * length + first + n) * heads + h) * dim;
         for (int64_t d = 0; d < dim; ++d) o[d] = static_cast<BFloat16>(acc[d * kQueries + n] * inverse[n]);
       }
     }
+    _mm_setcsr(csr);
     _tile_release();
     // torch's own brgemm caches which tile configuration is loaded: make it load its own again
     cpublas::brgemm_release();
