@@ -48,16 +48,17 @@ def _softmax_in_float64(q, k, v, rel_h, rel_w):
     ids=["global ViT-B", "windows", "filled part of windows", "key steps and query blocks cut short", "head of 96"],
 )
 def test_kernel_equals_the_softmax_with_the_bias_written_out(batch, heads, dim, grid, queries):
-    """Within bf16's rounding of the inputs' products and of the probabilities: no worse than a
-    few units of bf16 on outputs of order 1 (torch's fused bf16 kernel on the folded form is off
-    by twice as much on the ViT-B case)."""
+    """Within bf16's rounding: on average no worse than twice the error of rounding the exact
+    result itself to bf16, at most a few units of bf16 on outputs of order 1 (torch's fused bf16
+    kernel on the folded form is off by twice as much on the ViT-B case)."""
     q, k, v, rel_h, rel_w = _inputs(batch, heads, dim, grid, queries)
     with torch.inference_mode():
         got = amx_attention.biased_attention(q, k, v, rel_h, rel_w)
     expected = _softmax_in_float64(q, k, v, rel_h, rel_w)
     assert got.shape == expected.shape and got.dtype == torch.bfloat16
     error = (got.double() - expected).abs()
-    assert error.max() < 0.04 and error.mean() < 2e-3
+    rounding = (expected.bfloat16().double() - expected).abs()
+    assert error.max() < 0.04 and error.mean() < 2 * rounding.mean()
     assert got.transpose(1, 2).is_contiguous()  # token-major: the heads' concatenation is a view
 
 

@@ -20,7 +20,9 @@
 #include <unistd.h>
 
 #include <algorithm>
+#include <cmath>
 #include <cstdint>
+#include <utility>
 #include <limits>
 #include <vector>
 
@@ -41,10 +43,10 @@ constexpr int64_t kVectors = kQueries / kLanes;
 
 constexpr int64_t ceil_to(int64_t n, int64_t multiple) { return (n + multiple - 1) / multiple * multiple; }
 // The softmax runs in log2 units against a running reference per query, raised only when a
-// logit exceeds it by more than kSlack: exp2(x - reference) then stays below 2^64, far inside
-// float32's and bf16's range (sums of 4096 such values included), and the accumulator is
-// rescaled a few times per block instead of at every step. A step with a logit more than
-// kOverflow above the reference (the first, whose reference is -inf) is exponentiated again.
+// step's sum of exp2(x - reference) exceeds 2^kSlack: the values then stay below about 2^64, far
+// inside float32's and bf16's range (sums of 4096 such values included), and the accumulator is
+// rescaled a few times per block instead of at every step. A step whose sum exceeds
+// 2^kOverflow is exponentiated again.
 constexpr float kSlack = 64.f;
 constexpr float kOverflow = 100.f;
 constexpr float kLog2e = 1.4426950408889634f;
@@ -215,7 +217,7 @@ at::Tensor biased_attention(const at::Tensor& q, const at::Tensor& k, const at::
   // bf16 pairs (p[key, n], p[key + 1, n]) next to each other: the packed B of O^T = V^T P^T
   const __m512i interleave = _mm512_set_epi16(31, 15, 30, 14, 29, 13, 28, 12, 27, 11, 26, 10, 25, 9, 24, 8, 23, 7, 22, 6, 21, 5, 20, 4, 19,
                                               3, 18, 2, 17, 1, 16, 0);
-  const Vec log2_scale(static_cast<float>(scale) * kLog2e), slack(kSlack), overflow(kOverflow), zero(0.f);
+  const Vec log2_scale(static_cast<float>(scale) * kLog2e), slack(std::exp2(kSlack)), tiny(std::exp2(-kSlack)), overflow(std::exp2(kOverflow)), zero(0.f);
 
   // Each key's row and column on the key grid (a division per key, once per call)
   std::vector<int32_t> key_row(keys), key_col(keys);
@@ -250,32 +252,51 @@ at::Tensor biased_attention(const at::Tensor& q, const at::Tensor& k, const at::
       for (int64_t step = 0; step < steps; ++step) {
         const int64_t first_key = step * kKeys, step_keys = std::min(kKeys, keys - first_key);
         tile_product(key_block + first_key * dim, dim, ceil_to(step_keys, 32), dim, packed_q, cols, logits.data(), false);
-        // Queries o to o + 15 against this step's keys: their biased logits in log2 units, less
-        // the reference, exponentiated into the packed P^T and added to the sums; returns their
-        // maximum (over the reference). One column of queries at a time, so that its sums and
-        // maximum stay in registers, and the reference subtracted from the step's rows of h terms
+        // The biased logits in log2 units, less the reference, of keys j and j + 1 for queries
+        // o to o + 15 (one column t of queries at a time, so that sums and maxima stay in
+        // registers), after `shift` has subtracted the reference from the step's rows of h terms
         // once rather than from every logit.
-        auto exponentiate = [&](int64_t t) {
-          const int64_t o = t * kLanes;
+        const float* w_terms = block.rel_w.data();
+        auto shift = [&](int64_t t) {
           for (int64_t r = key_row[first_key]; r <= key_row[first_key + step_keys - 1]; ++r)
-            (Vec::loadu(block.rel_h.data() + r * kQueries + o) - ref[t]).store(shifted.data() + r * kLanes);
-          const float* w_terms = block.rel_w.data() + o;
-          Vec top(-std::numeric_limits<float>::infinity()), total0 = zero, total1 = zero;
+            (Vec::loadu(block.rel_h.data() + r * kQueries + t * kLanes) - ref[t]).store(shifted.data() + r * kLanes);
+        };
+        auto logits_of = [&](int64_t j, int64_t o) {
+          const int64_t key = first_key + j;
+          const float* s = logits.data() + j * kQueries + o;
+          const Vec h0 = Vec::loadu(shifted.data() + key_row[key] * kLanes), h1 = Vec::loadu(shifted.data() + key_row[key + 1] * kLanes);
+          const Vec y0 = at::vec::fmadd(Vec::loadu(s), log2_scale, h0 + Vec::loadu(w_terms + key_col[key] * kQueries + o));
+          const Vec y1 = at::vec::fmadd(Vec::loadu(s + kQueries), log2_scale, h1 + Vec::loadu(w_terms + key_col[key + 1] * kQueries + o));
+          return std::make_pair(y0, y1);
+        };
+        // The step's maximum over the reference, for a probe.
+        auto maximum = [&](int64_t t) {
+          shift(t);
+          Vec top(-std::numeric_limits<float>::infinity());
           for (int64_t j = 0; j < step_keys; j += 2) {
-            const int64_t key = first_key + j;
-            const float* s = logits.data() + j * kQueries + o;
-            const Vec h0 = Vec::loadu(shifted.data() + key_row[key] * kLanes), h1 = Vec::loadu(shifted.data() + key_row[key + 1] * kLanes);
-            const Vec y0 = at::vec::fmadd(Vec::loadu(s), log2_scale, h0 + Vec::loadu(w_terms + key_col[key] * kQueries));
-            const Vec y1 = at::vec::fmadd(Vec::loadu(s + kQueries), log2_scale, h1 + Vec::loadu(w_terms + key_col[key + 1] * kQueries));
+            const auto [y0, y1] = logits_of(j, t * kLanes);
+            top = at::vec::maximum(top, at::vec::maximum(y0, y1));
+          }
+          return top;
+        };
+        // The step's exponentials into the packed P^T, added to the sums; returns the step's sums.
+        // No maximum is tracked: a step's sum bounds it well enough (see below), and one
+        // operation fewer per logit is 8% of the kernel.
+        auto exponentiate = [&](int64_t t) {
+          shift(t);
+          const int64_t o = t * kLanes;
+          Vec total0 = zero, total1 = zero;
+          for (int64_t j = 0; j < step_keys; j += 2) {
+            const auto [y0, y1] = logits_of(j, o);
             const Vec e0 = exp2_fast(y0), e1 = exp2_fast(y1);
             total0 += e0;
             total1 += e1;
             const __m512i pair = (__m512i)_mm512_cvtne2ps_pbh(e1, e0);
             _mm512_storeu_si512(probs.data() + j * kQueries + 2 * o, _mm512_permutexvar_epi16(interleave, pair));
-            top = at::vec::maximum(top, at::vec::maximum(y0, y1));
           }
-          sum[t] = sum[t] + (total0 + total1);
-          return top;
+          const Vec total = total0 + total1;
+          sum[t] = sum[t] + total;
+          return total;
         };
         // The sums and the accumulator's columns t, times alpha: a new reference for them.
         auto rescale = [&](int64_t t, const Vec& alpha) {
@@ -285,23 +306,23 @@ at::Tensor biased_attention(const at::Tensor& q, const at::Tensor& k, const at::
             (Vec::loadu(a) * alpha).store(a);
           }
         };
+        // The reference starts at 0. A step whose sum exceeds 2^kSlack raises it by
+        // floor(log2(sum)), which lies between the step's maximum and 7 above it, after the
+        // step's product. A step past 2^kOverflow (or NaN), or a first step below 2^-kSlack (the
+        // logits far below 0), is probed for its maximum, moved to it and exponentiated again.
         Vec raised[kVectors];
         for (int64_t t = 0; t < vectors; ++t) {
-          const Vec before = sum[t], over = exponentiate(t);
+          const Vec before = sum[t], total = exponentiate(t);
           raised[t] = ref[t];
-          if (step == 0) {
-            // The first step was a probe against 0: its maximum is the reference.
-            ref[t] = raised[t] = over;
-            sum[t] = zero;
-            exponentiate(t);
-            continue;
-          }
-          const __mmask16 raise = _mm512_cmp_ps_mask(over, slack, _CMP_GT_OQ);
-          if (!raise) continue;
-          raised[t] = _mm512_mask_add_ps(ref[t], raise, ref[t], over);
-          if (!_mm512_cmp_ps_mask(over, overflow, _CMP_GT_OQ)) continue;  // raised after the product
+          const __mmask16 low = step == 0 ? _mm512_cmp_ps_mask(total, tiny, _CMP_LT_OQ) : 0;
+          const __mmask16 raise = _mm512_cmp_ps_mask(total, slack, _CMP_NLE_UQ);
+          if (!raise && !low) continue;
+          raised[t] = _mm512_mask_add_ps(ref[t], raise, ref[t], _mm512_getexp_ps(total));
+          if (!low && !_mm512_cmp_ps_mask(total, overflow, _CMP_NLE_UQ)) continue;  // raised after the product
+          const Vec top = ref[t] + maximum(t);
+          raised[t] = step == 0 ? top : at::vec::maximum(ref[t], top);
           sum[t] = before;
-          rescale(t, exp2_fast(ref[t] - raised[t]));
+          if (step > 0) rescale(t, exp2_fast(ref[t] - raised[t]));
           ref[t] = raised[t];
           exponentiate(t);
         }
