@@ -79,17 +79,21 @@ def test_kernel_rescales_when_a_later_key_raises_the_maximum():
 
 
 @needs_kernel
-@pytest.mark.parametrize("jump", [50.0, 100.0], ids=["reference raised after the step", "step exponentiated again"])
-def test_kernel_follows_logits_that_jump_at_every_step(jump):
+@pytest.mark.parametrize(
+    "start, jump", [(0.0, 50.0), (0.0, 100.0), (-200.0, 0.0)], ids=["reference raised after the step", "step exponentiated again", "far below 0"]
+)
+def test_kernel_follows_logits_that_jump_at_every_step(start, jump):
     """Logits that rise by `jump` nats (72 or 144 in log2 units) from one step of 128 keys to the
-    next: beyond the kernel's slack (64), and for 100 beyond its overflow guard (100) too."""
+    next: beyond the kernel's slack (64), and for 100 beyond its overflow guard (100) too; or
+    that all lie near -200 nats, where exponentials against the kernel's first reference, 0,
+    would underflow."""
     torch.manual_seed(4)
     grid, dim = (16, 32), 64
     keys = grid[0] * grid[1]
     q = torch.zeros(1, 1, keys, dim)
     q[..., 0] = 8.0  # logit of key j = k[j, 0] at the scale 1/8
     k = torch.zeros(1, 1, keys, dim)
-    k[..., 0] = jump * (torch.arange(keys) // 128) + 2.0 * torch.randn(keys)
+    k[..., 0] = start + jump * (torch.arange(keys) // 128) + 2.0 * torch.randn(keys)
     v = torch.randn(1, 1, keys, dim)
     rel_h, rel_w = torch.zeros(1, 1, *grid, grid[0]), torch.zeros(1, 1, *grid, grid[1])
     low = [x.bfloat16() for x in (q, k, v, rel_h, rel_w)]
