@@ -105,15 +105,18 @@ def test_kernel_follows_logits_that_jump_at_every_step(start, jump):
 
 
 @needs_kernel
-def test_fast_global_attention_runs_the_kernel(monkeypatch):
-    """bf16 on the CPU, longer than a window, heads of a multiple of 32: the kernel, not torch's
-    fused one, and its result unchanged by the dispatch."""
+@pytest.mark.parametrize("grid, spare", [(40, 0), (14, 12)], ids=["global", "window with spare keys"])
+def test_fast_attention_runs_the_kernel(monkeypatch, grid, spare):
+    """bf16 on the CPU, heads of a multiple of 32: the kernel, not torch's fused one, for global
+    attention and for windows, whose spare keys (zeros appended for the mask's sake) it drops;
+    its result unchanged by the dispatch."""
     from threedoi_ros.network import image_encoder
 
     monkeypatch.setattr(image_encoder, "_FUSED_CPU_ATTENTION", None)  # the folded path would fail
-    q, k, v, rel_h, rel_w = _inputs(1, 2, 32, (40, 40), (40, 40))
+    q, k, v, rel_h, rel_w = _inputs(1, 2, 32, (grid, grid), (grid, grid))
+    padded = [torch.cat([x, torch.zeros_like(x[..., :spare, :])], dim=-2) for x in (k, v)]
     with torch.inference_mode():
-        got = biased_attention(q, k, v, rel_h, rel_w)
+        got = biased_attention(q, *padded, rel_h, rel_w)
         direct = amx_attention.biased_attention(q, k, v, rel_h, rel_w)
     assert torch.equal(got, direct)
 

@@ -70,13 +70,14 @@ def biased_attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, rel_h: t
 
     Exact forms; which is faster depends on the arithmetic and the length (measured on AMX, per
     block: global fp32 masked 0.38 s, folded 0.61 s; global bf16 masked 0.19 s, folded 0.12 s,
-    folded by quadrants 0.11 s, the package's AMX kernel 0.10 s; 14x14 windows bf16 masked 17 ms,
-    folded 30 ms, the AMX kernel no faster than the mask). Folding by quadrants needs the CPU
-    kernel's log-sum-exp and a grid of even sides.
+    folded by quadrants 0.11 s, the package's AMX kernel 0.07 s; 14x14 windows bf16 masked 15 to
+    16 ms, folded 30 ms, the AMX kernel 11 ms). Folding by quadrants needs the CPU kernel's
+    log-sum-exp and a grid of even sides. The AMX kernel takes no spare keys (`spare_keys`).
     """
+    if q.dtype != torch.float32 and amx_attention.applies(q, rel_h, rel_w):
+        keys = rel_h.shape[-1] * rel_w.shape[-1]
+        return amx_attention.biased_attention(q, k[..., :keys, :], v[..., :keys, :], rel_h, rel_w)
     if q.dtype != torch.float32 and q.shape[-2] > FOLD_MIN_LENGTH:
-        if amx_attention.applies(q, rel_h, rel_w):
-            return amx_attention.biased_attention(q, k, v, rel_h, rel_w)
         quadrants = q.device.type == "cpu" and _FUSED_CPU_ATTENTION is not None and rel_h.shape[-1] % 2 == 0 and rel_w.shape[-1] % 2 == 0
         return folded_attention(q, k, v, rel_h, rel_w, quadrants)
     return masked_attention(q, k, v, rel_h, rel_w)

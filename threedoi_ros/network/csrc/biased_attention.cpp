@@ -40,6 +40,7 @@ constexpr int64_t kQueries = 64;
 constexpr int64_t kKeys = 128;
 constexpr int64_t kLanes = 16;
 constexpr int64_t kVectors = kQueries / kLanes;
+static_assert(kKeys % kLanes == 0 && kQueries % 32 == 0, "steps and blocks of whole vectors and tiles");
 
 constexpr int64_t ceil_to(int64_t n, int64_t multiple) { return (n + multiple - 1) / multiple * multiple; }
 // The softmax runs in log2 units against a running reference per query, raised only when a
@@ -51,17 +52,17 @@ constexpr float kSlack = 64.f;
 constexpr float kOverflow = 100.f;
 constexpr float kLog2e = 1.4426950408889634f;
 
-// 2^t: 2^floor(t) by vscalefps times a degree-3 polynomial of the fraction (least squares in
-// relative error: at most 7.7e-5, fifty times below bf16's rounding of the result). The vector
-// units are the kernel's bottleneck (about 12 cycles per 16 logits), so every operation per
-// logit counts: degree 4 (2.7e-6) cost one more.
+// 2^t: a degree-3 polynomial of t's fraction (vreduceps: t - floor(t) in one operation; least
+// squares in relative error, at most 7.7e-5, fifty times below bf16's rounding of the result)
+// times 2^floor(t) (vscalefps floors its exponent itself). Five operations: the vector units are
+// the kernel's bottleneck (about 12 cycles per 16 logits), so each one per logit counts; degree
+// 4 (2.7e-6) cost one more.
 inline __m512 exp2_fast(__m512 t) {
-  const __m512 n = _mm512_roundscale_ps(t, _MM_FROUND_TO_NEG_INF | _MM_FROUND_NO_EXC);
-  const __m512 f = _mm512_sub_ps(t, n);
+  const __m512 f = _mm512_reduce_ps(t, _MM_FROUND_TO_NEG_INF);
   __m512 p = _mm512_fmadd_ps(f, _mm512_set1_ps(0.077907167f), _mm512_set1_ps(0.226233199f));
   p = _mm512_fmadd_ps(f, p, _mm512_set1_ps(0.695777118f));
   p = _mm512_fmadd_ps(f, p, _mm512_set1_ps(0.999927819f));
-  return _mm512_scalef_ps(p, n);
+  return _mm512_scalef_ps(p, t);
 }
 
 // All eight tiles are 16 rows of 64 bytes: 0-3 accumulate a 32 x 32 block of float32 (2 x 2
@@ -120,21 +121,37 @@ bool tiles_granted() {
 
 // Per (batch, head): the keys as a contiguous keys x D matrix (the A of S^T = K Q^T), then the
 // values transposed in steps of kKeys keys, D x kKeys each (the A of O^T = V^T P^T), zero past
-// the last key.
+// the last key. The values are transposed 16 keys x 2 channels at a time, by a gather of the
+// keys' channel pairs (4 ms per global ViT-B block went to a scalar transpose and zeroing the
+// whole buffer).
 void lay_out_keys_and_values(const at::Tensor& k, const at::Tensor& v, int64_t heads, int64_t steps, BFloat16* out) {
-  const int64_t keys = k.size(2), dim = k.size(3), per_head = steps * kKeys * dim * 2;
+  const int64_t keys = k.size(2), dim = k.size(3), per_head = steps * kKeys * dim * 2, padded = steps * kKeys;
   const BFloat16* kd = k.const_data_ptr<BFloat16>();
   const BFloat16* vd = v.const_data_ptr<BFloat16>();
+  const int64_t v_stride = v.stride(2);
+  alignas(64) int32_t lane_offsets[kLanes];
+  for (int64_t lane = 0; lane < kLanes; ++lane) lane_offsets[lane] = static_cast<int32_t>(lane * v_stride * 2);
+  const __m512i offsets = _mm512_load_si512(lane_offsets);
   at::parallel_for(0, k.size(0) * heads, 1, [&](int64_t begin, int64_t end) {
     for (int64_t bh = begin; bh < end; ++bh) {
       const BFloat16* kb = kd + (bh / heads) * k.stride(0) + (bh % heads) * k.stride(1);
       const BFloat16* vb = vd + (bh / heads) * v.stride(0) + (bh % heads) * v.stride(1);
       BFloat16* key_rows = out + bh * per_head;
-      BFloat16* value_steps = key_rows + steps * kKeys * dim;
-      for (int64_t n = 0; n < keys; ++n) {
-        std::copy(kb + n * k.stride(2), kb + n * k.stride(2) + dim, key_rows + n * dim);
-        BFloat16* column = value_steps + (n / kKeys) * dim * kKeys + n % kKeys;
-        for (int64_t d = 0; d < dim; ++d) column[d * kKeys] = vb[n * v.stride(2) + d];
+      BFloat16* value_steps = key_rows + padded * dim;
+      for (int64_t n = 0; n < keys; ++n) std::copy(kb + n * k.stride(2), kb + n * k.stride(2) + dim, key_rows + n * dim);
+      std::fill(key_rows + keys * dim, key_rows + padded * dim, BFloat16(0.f));
+      for (int64_t n = 0; n < padded; n += kLanes) {
+        BFloat16* step = value_steps + (n / kKeys) * dim * kKeys + n % kKeys;
+        if (n + kLanes <= keys) {
+          for (int64_t d = 0; d < dim; d += 2) {
+            const __m512i pairs = _mm512_i32gather_epi32(offsets, vb + n * v_stride + d, 1);
+            _mm256_storeu_si256(reinterpret_cast<__m256i*>(step + d * kKeys), _mm512_cvtepi32_epi16(pairs));
+            _mm256_storeu_si256(reinterpret_cast<__m256i*>(step + (d + 1) * kKeys), _mm512_cvtepi32_epi16(_mm512_srli_epi32(pairs, 16)));
+          }
+          continue;
+        }
+        for (int64_t d = 0; d < dim; ++d)
+          for (int64_t i = 0; i < kLanes; ++i) step[d * kKeys + i] = n + i < keys ? vb[(n + i) * v_stride + d] : BFloat16(0.f);
       }
     }
   });
@@ -204,7 +221,7 @@ at::Tensor biased_attention(const at::Tensor& q, const at::Tensor& k, const at::
   const int64_t batch = q.size(0), heads = q.size(1), length = q.size(2), dim = q.size(3), keys = k.size(2);
   const int64_t key_rows = rel_h.size(-1), key_cols = rel_w.size(-1), grid_cols = rel_h.size(3);
   const int64_t steps = (keys + kKeys - 1) / kKeys, per_head = steps * kKeys * dim * 2;
-  auto laid_out = at::zeros({batch * heads, per_head}, q.options());
+  auto laid_out = at::empty({batch * heads, per_head}, q.options());
   lay_out_keys_and_values(k, v, heads, steps, laid_out.data_ptr<BFloat16>());
 
   auto out = at::empty({batch, length, heads, dim}, q.options());
