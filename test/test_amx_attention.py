@@ -136,3 +136,13 @@ def test_kernel_names_what_is_wrong_with_its_inputs(change, message):
     inputs = change(list(_inputs(1, 2, 32, (6, 6), (6, 6))))
     with pytest.raises(RuntimeError, match=message):
         amx_attention.biased_attention(*inputs)
+
+
+@needs_kernel
+def test_bench_counts_the_kernel_as_fused_attention():
+    from threedoi_ros.benchmark import time_shares
+
+    inputs = _inputs(1, 2, 64, (14, 14), (14, 14))
+    with torch.inference_mode():
+        shares = time_shares(lambda: amx_attention.biased_attention(*inputs))
+    assert shares.attention > 0 and shares.products == 0

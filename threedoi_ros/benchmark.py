@@ -193,6 +193,7 @@ def bf16_gemm_rate(shapes: Sequence[tuple[int, int, int]] = ((4096, 768, 2304), 
 
 # Where a stage's time goes, by the profiler's name for each kernel (self time, calling thread).
 ATTENTION_KERNELS = frozenset({
+    "threedoi::biased_attention",  # the package's AMX kernel (network/amx_attention.py)
     "aten::_scaled_dot_product_flash_attention_for_cpu",
     "aten::_scaled_dot_product_flash_attention",
     "aten::_scaled_dot_product_efficient_attention",
