@@ -16,7 +16,7 @@ def test_kernel_is_built_and_loaded_where_the_cpu_has_amx():
     """A set-up that skipped building the kernel fails here on an AMX machine (CI's included)."""
     if cpu_has_amx_bf16() and torch.backends.cpu.get_cpu_capability() == "AVX512":
         assert amx_attention.status() == "loaded"
-        assert "global attention: the AMX kernel" in configure("cpu", "bf16").describe()
+        assert "attention: the AMX kernel" in configure("cpu", "bf16").describe()
     else:
         assert amx_attention.status().startswith("not ")
         assert "torch's fused kernel (AMX kernel not " in configure("cpu", "bf16").describe()

@@ -103,7 +103,7 @@ class Runtime:
         text = f"{self.device.type}, {self.precision}{unit} ({path} path), {self.threads} threads"
         if self.device.type == "cpu" and self.precision == "bf16":
             kernel = amx_attention.status()
-            text += ", global attention: " + ("the AMX kernel" if kernel == "loaded" else f"torch's fused kernel (AMX kernel {kernel})")
+            text += ", attention: " + ("the AMX kernel" if kernel == "loaded" else f"torch's fused kernel (AMX kernel {kernel})")
         return text
 
 
