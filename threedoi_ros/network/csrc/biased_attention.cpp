@@ -1,7 +1,8 @@
 // softmax(q k^T * scale + bias) v in bf16 on the CPU's matrix units (AMX), with SAM's decomposed
 // relative-position bias, bias[i, j] = rel_h[i, row(j)] + rel_w[i, col(j)], added as the logits
-// are made. torch's fused CPU kernel takes no such bias, so the Python path folds it into wider
-// heads and zero-pads v (see image_encoder.folded_attention); this kernel does neither.
+// are made, for the fast path's global blocks and windows alike. torch's fused CPU kernel takes no
+// such bias, so without this kernel the global blocks fold it into wider heads and zero-pad v
+// (image_encoder.folded_attention) and the windows build it as a mask; this kernel does neither.
 //
 // The products run on the AMX tiles directly: oneDNN's small-matrix kernel (at::native::cpublas
 // brgemm) spent about three times as long per 64 x 64 x 64 product here, in loading and storing
@@ -22,8 +23,8 @@
 #include <algorithm>
 #include <cmath>
 #include <cstdint>
-#include <utility>
 #include <limits>
+#include <utility>
 #include <vector>
 
 namespace {
@@ -43,6 +44,7 @@ constexpr int64_t kVectors = kQueries / kLanes;
 static_assert(kKeys % kLanes == 0 && kQueries % 32 == 0, "steps and blocks of whole vectors and tiles");
 
 constexpr int64_t ceil_to(int64_t n, int64_t multiple) { return (n + multiple - 1) / multiple * multiple; }
+
 // The softmax runs in log2 units against a running reference per query, raised only when a
 // step's sum of exp2(x - reference) exceeds 2^kSlack: the values then stay below about 2^64, far
 // inside float32's and bf16's range (sums of 4096 such values included), and the accumulator is
@@ -212,7 +214,10 @@ void check_inputs(const at::Tensor& q, const at::Tensor& k, const at::Tensor& v,
   const int64_t rows = rel_h.size(-1), cols = rel_w.size(-1);
   TORCH_CHECK(k.size(2) == rows * cols && rows % 2 == 0 && cols % 2 == 0 && q.size(3) % 32 == 0,
               "threedoi::biased_attention: needs keys = an even-sided grid of rel_h x rel_w positions and a head dim divisible by 32");
-  TORCH_CHECK(q.size(2) * q.stride(2) * 2 < std::numeric_limits<int32_t>::max(), "threedoi::biased_attention: q too large");
+  // The gathers address a block's queries and bias terms by 32-bit byte offsets.
+  const int64_t reach = std::max({kQueries * q.stride(2), rel_h.size(2) * rel_h.stride(2) + rel_h.size(3) * rel_h.stride(3),
+                                  rel_w.size(2) * rel_w.stride(2) + rel_w.size(3) * rel_w.stride(3), kLanes * v.stride(2)});
+  TORCH_CHECK(reach * 2 < std::numeric_limits<int32_t>::max(), "threedoi::biased_attention: inputs too large for 32-bit offsets");
 }
 
 at::Tensor biased_attention(const at::Tensor& q, const at::Tensor& k, const at::Tensor& v, const at::Tensor& rel_h, const at::Tensor& rel_w,
