@@ -2,7 +2,8 @@
 bias) v in bf16 with the decomposed relative-position bias added as the logits are made.
 
 torch's fused CPU kernel takes no such bias, so without this kernel the global blocks fold the
-bias into wider heads (`image_encoder.folded_attention`). setup.py builds the kernel where it
+bias into wider heads (`image_encoder.folded_attention`) and the windows attend with it as a
+mask (`image_encoder.masked_attention`). setup.py builds the kernel where it
 can (x86_64 Linux, torch importable); it is loaded only on CPUs with AVX-512 and AMX, the only
 ones it was compiled for, and `status()` says whether it runs and, if not, why.
 """
