@@ -14,7 +14,7 @@ def attention_kernel() -> dict:
     """The AMX attention kernel (threedoi_ros/network/csrc) as a torch C++ extension, on x86_64
     Linux where torch is importable at build time; elsewhere the package is pure Python and the
     encoder uses torch's own fused attention (`threedoi_ros.network.amx_attention` says which)."""
-    if platform.system() != "Linux" or platform.machine() not in ("x86_64", "AMD64"):
+    if platform.system() != "Linux" or platform.machine() != "x86_64":
         return {}
     try:
         from torch.utils.cpp_extension import BuildExtension, CppExtension

@@ -51,10 +51,12 @@ def available() -> bool:
     return status() == "loaded"
 
 
-def applies(q: torch.Tensor, rel_h: torch.Tensor, rel_w: torch.Tensor) -> bool:
-    """Whether the kernel takes these (B, heads, L, d) queries and their bias factors."""
-    even_grid = rel_h.shape[-1] % 2 == 0 and rel_w.shape[-1] % 2 == 0
-    return q.device.type == "cpu" and q.dtype == torch.bfloat16 and q.shape[-1] % 32 == 0 and even_grid and available()
+def runs(dtype: torch.dtype, device: torch.device, head_dim: int, key_grid: tuple[int, int]) -> bool:
+    """Whether the kernel takes attention in `dtype` on `device`, heads of `head_dim`, over an
+    h x w grid of keys: known before the projections exist, so that callers lay out nothing
+    (spare keys) that only the other paths need."""
+    even_grid = key_grid[0] % 2 == 0 and key_grid[1] % 2 == 0
+    return device.type == "cpu" and dtype == torch.bfloat16 and head_dim % 32 == 0 and even_grid and available()
 
 
 def biased_attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, rel_h: torch.Tensor, rel_w: torch.Tensor) -> torch.Tensor:

@@ -72,9 +72,10 @@ def biased_attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, rel_h: t
     block: global fp32 masked 0.38 s, folded 0.61 s; global bf16 masked 0.19 s, folded 0.12 s,
     folded by quadrants 0.11 s, the package's AMX kernel 0.07 s; 14x14 windows bf16 masked 15 to
     16 ms, folded 30 ms, the AMX kernel 11 ms). Folding by quadrants needs the CPU kernel's
-    log-sum-exp and a grid of even sides. The AMX kernel takes no spare keys (`spare_keys`).
+    log-sum-exp and a grid of even sides. The AMX kernel takes no spare keys (`spare_keys`): any
+    after the key grid are dropped.
     """
-    if q.dtype != torch.float32 and amx_attention.applies(q, rel_h, rel_w):
+    if amx_attention.runs(q.dtype, q.device, q.shape[-1], (rel_h.shape[-1], rel_w.shape[-1])):
         keys = rel_h.shape[-1] * rel_w.shape[-1]
         return amx_attention.biased_attention(q, k[..., :keys, :], v[..., :keys, :], rel_h, rel_w)
     if q.dtype != torch.float32 and q.shape[-2] > FOLD_MIN_LENGTH:
@@ -271,7 +272,9 @@ class Attention(nn.Module):
             # The padded tokens are zeros, so their q, k, v are the qkv bias: fill them in
             # directly rather than running the projection on them.
             grid = (self.window, self.window)
-            groups = window_partition(qkv, self.window, fill=self.qkv.bias, spare=spare_keys(self.window**2, qkv.dtype))
+            masked = not amx_attention.runs(qkv.dtype, qkv.device, self.rel_pos_h.shape[-1], grid)
+            spare = spare_keys(self.window**2, qkv.dtype) if masked else 0
+            groups = window_partition(qkv, self.window, fill=self.qkv.bias, spare=spare)
             out = window_unpartition([self._attend(windows, grid, filled) for windows, filled in groups], self.window, (h, w))
         else:
             out = self._attend(qkv.flatten(1, 2), (h, w)).view(batch, h, w, -1)

@@ -163,15 +163,15 @@ void lay_out_keys_and_values(const at::Tensor& k, const at::Tensor& v, int64_t h
 // and its bias terms queries-last in log2 units, by gathers of 16 queries; lanes past the last
 // query repeat it and are never stored.
 struct QueryBlock {
+  const int64_t dim, key_rows, key_cols;
   std::vector<uint32_t> packed;
   std::vector<float> rel_h, rel_w;
 
   QueryBlock(int64_t dim, int64_t rows, int64_t cols)
-      : packed(dim / 2 * kQueries), rel_h(rows * kQueries), rel_w(cols * kQueries) {}
+      : dim(dim), key_rows(rows), key_cols(cols), packed(dim / 2 * kQueries), rel_h(rows * kQueries), rel_w(cols * kQueries) {}
 
   void gather(const BFloat16* q, int64_t q_stride, const BFloat16* h_terms, const at::Tensor& rel_h_t, const BFloat16* w_terms,
               const at::Tensor& rel_w_t, int64_t first, int64_t count, int64_t grid_cols) {
-    const int64_t dim = static_cast<int64_t>(packed.size()) / kQueries * 2;
     for (int64_t t = 0; t < ceil_to(count, kLanes) / kLanes; ++t) {
       alignas(64) int32_t q_off[kLanes], h_off[kLanes], w_off[kLanes];
       for (int64_t lane = 0; lane < kLanes; ++lane) {
@@ -183,8 +183,8 @@ struct QueryBlock {
       const __m512i q_offsets = _mm512_load_si512(q_off);
       for (int64_t d2 = 0; d2 < dim / 2; ++d2)
         _mm512_storeu_si512(packed.data() + d2 * kQueries + t * kLanes, _mm512_i32gather_epi32(q_offsets, q + 2 * d2, 1));
-      spread(_mm512_load_si512(h_off), h_terms, static_cast<int64_t>(rel_h.size()) / kQueries, rel_h.data() + t * kLanes);
-      spread(_mm512_load_si512(w_off), w_terms, static_cast<int64_t>(rel_w.size()) / kQueries, rel_w.data() + t * kLanes);
+      spread(_mm512_load_si512(h_off), h_terms, key_rows, rel_h.data() + t * kLanes);
+      spread(_mm512_load_si512(w_off), w_terms, key_cols, rel_w.data() + t * kLanes);
     }
   }
 
