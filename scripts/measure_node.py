@@ -24,7 +24,7 @@ import time
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
+sys.path.insert(0, str(REPO / "threedoi_ros"))
 
 import numpy as np  # noqa: E402
 from builtin_interfaces.msg import Time  # noqa: E402
@@ -45,7 +45,7 @@ from threedoi_ros.runtime import cpu_has_amx_bf16  # noqa: E402
 
 RELIABLE = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
 OUTPUTS = {"masks": Image, "affordance": Image, "affordance/color": Image, "depth": Image, "overlay": Image, "markers": MarkerArray, "interactions": String}
-PHOTO = REPO / "test" / "data" / "images" / "AR_0Mi_dDnmF2Y_6_2610_15.jpg"
+PHOTO = REPO / "threedoi_ros" / "test" / "data" / "images" / "AR_0Mi_dDnmF2Y_6_2610_15.jpg"
 DOMAIN = 57
 
 

@@ -14,14 +14,14 @@ from rclpy.qos import QoSProfile, ReliabilityPolicy
 from bags.graph import Harness
 from nodes.launcher import workspace_env
 
-REPO = Path(__file__).resolve().parents[1]
+WORKSPACE = Path(__file__).resolve().parents[2]  # the repository root, where scripts/setup builds install/
 RELIABLE = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
 _domains = itertools.count()
 
 
 def install_env() -> dict[str, str]:
     """The environment of `source install/setup.bash` in this repository."""
-    return workspace_env(REPO / "install")
+    return workspace_env(WORKSPACE / "install")
 
 
 def new_domain_id() -> int:
