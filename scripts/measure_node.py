@@ -35,16 +35,24 @@ from sensor_msgs.msg import Image  # noqa: E402
 from std_msgs.msg import Header, String  # noqa: E402
 from visualization_msgs.msg import MarkerArray  # noqa: E402
 
-from msg_adapters.image import array_to_image  # noqa: E402
 from bags.graph import Harness  # noqa: E402
+from msg_adapters.image import array_to_image  # noqa: E402
 from nodes.launcher import NodeProcess, workspace_env  # noqa: E402
-from threedoi_ros.benchmark import cpu_model, format_table  # noqa: E402
 from threedoi_ros.checkpoint import make_test_checkpoint  # noqa: E402
-from threedoi_ros.image_file import read_rgb  # noqa: E402
-from threedoi_ros.runtime import cpu_has_amx_bf16  # noqa: E402
+from threedoi_ros.inference.benchmark import cpu_model, format_table  # noqa: E402
+from threedoi_ros.inference.runtime import cpu_has_amx_bf16  # noqa: E402
+from threedoi_ros.io.images import read_rgb  # noqa: E402
 
 RELIABLE = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
-OUTPUTS = {"masks": Image, "affordance": Image, "affordance/color": Image, "depth": Image, "overlay": Image, "markers": MarkerArray, "interactions": String}
+OUTPUTS = {
+    "masks": Image,
+    "affordance": Image,
+    "affordance/color": Image,
+    "depth": Image,
+    "overlay": Image,
+    "markers": MarkerArray,
+    "interactions": String,
+}
 PHOTO = REPO / "threedoi_ros" / "test" / "data" / "images" / "AR_0Mi_dDnmF2Y_6_2610_15.jpg"
 DOMAIN = 57
 
@@ -60,7 +68,9 @@ class Probe:
         self.arrivals: dict[int, dict[str, float]] = {}
         self.diagnostics: list[DiagnosticArray] = []
         for name, kind in OUTPUTS.items():
-            self.node.create_subscription(kind, f"/interaction_node/{name}", lambda m, n=name: self._arrived(n, m), RELIABLE)
+            self.node.create_subscription(
+                kind, f"/interaction_node/{name}", lambda m, n=name: self._arrived(n, m), RELIABLE
+            )
         self.node.create_subscription(DiagnosticArray, "/diagnostics", self.diagnostics.append, 10)
 
     def _arrived(self, name: str, msg) -> None:
@@ -90,14 +100,27 @@ def _rss_mib(pid: int) -> float:
 
 def run_precision(checkpoint: Path, precision: str, frames: int, seconds: float, rgb: np.ndarray) -> dict[str, object]:
     env = workspace_env(REPO / "install") | {"ROS_DOMAIN_ID": str(DOMAIN)}
-    node = NodeProcess({"checkpoint": str(checkpoint), "precision": precision, "image_reliability": "reliable", "tracking": True, "diagnostics_period": 1.0}, env=env)
+    node = NodeProcess(
+        {
+            "checkpoint": str(checkpoint),
+            "precision": precision,
+            "image_reliability": "reliable",
+            "tracking": True,
+            "diagnostics_period": 1.0,
+        },
+        env=env,
+    )
     probe = Probe()
     spin_until = probe.harness.spin_until
     try:
-        if not spin_until(lambda: probe.images.get_subscription_count() > 0 and probe.queries.get_subscription_count() > 0, 180):
+        if not spin_until(
+            lambda: probe.images.get_subscription_count() > 0 and probe.queries.get_subscription_count() > 0, 180
+        ):
             raise RuntimeError(f"node did not come up:\n{node.output()}")
         query = PolygonStamped(header=_header(0))
-        query.polygon.points = [Point32(x=float(x), y=float(y)) for x, y in ((200, 200), (640, 360), (1000, 500), (300, 600), (1100, 150))]
+        query.polygon.points = [
+            Point32(x=float(x), y=float(y)) for x, y in ((200, 200), (640, 360), (1000, 500), (300, 600), (1100, 150))
+        ]
         probe.queries.publish(query)
         image_msgs = {}
         latencies = []
@@ -129,9 +152,16 @@ def run_precision(checkpoint: Path, precision: str, frames: int, seconds: float,
         values = {kv.key: kv.value for kv in probe.diagnostics[-1].status[0].values} if probe.diagnostics else {}
         return {
             "precision": values.get("precision", precision),
-            "p50": statistics.median(latencies), "p95": float(np.percentile(latencies, 95)), "max": max(latencies),
-            "sent": sent, "answered": answered, "dropped": values.get("frames dropped", "?"),
-            "cpu": 100 * cpu / wall, "rss_start": rss_start, "rss_peak": rss_peak, "rss_end": _rss_mib(node.pid),
+            "p50": statistics.median(latencies),
+            "p95": float(np.percentile(latencies, 95)),
+            "max": max(latencies),
+            "sent": sent,
+            "answered": answered,
+            "dropped": values.get("frames dropped", "?"),
+            "cpu": 100 * cpu / wall,
+            "rss_start": rss_start,
+            "rss_peak": rss_peak,
+            "rss_end": _rss_mib(node.pid),
         }
     finally:
         probe.harness.close()
@@ -140,22 +170,57 @@ def run_precision(checkpoint: Path, precision: str, frames: int, seconds: float,
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--checkpoint", help="ViT-B checkpoint (default: synthetic ViT-B weights in a temporary file; same cost)")
+    parser.add_argument(
+        "--checkpoint", help="ViT-B checkpoint (default: synthetic ViT-B weights in a temporary file; same cost)"
+    )
     parser.add_argument("--frames", type=int, default=20)
     parser.add_argument("--seconds", type=float, default=60.0)
     args = parser.parse_args()
     rgb = read_rgb(PHOTO)
     precisions = ["fp32"] + (["bf16"] if cpu_has_amx_bf16() else [])
     with tempfile.TemporaryDirectory() as tmp:
-        checkpoint = Path(args.checkpoint) if args.checkpoint else make_test_checkpoint(Path(tmp) / "synthetic_vit_b.pth")
+        checkpoint = (
+            Path(args.checkpoint) if args.checkpoint else make_test_checkpoint(Path(tmp) / "synthetic_vit_b.pth")
+        )
         rows = [run_precision(checkpoint, p, args.frames, args.seconds, rgb) for p in precisions]
-    profile = os.environ.get("FASTDDS_DEFAULT_PROFILES_FILE") or os.environ.get("FASTRTPS_DEFAULT_PROFILES_FILE") or "none (Fast DDS defaults)"
-    print(f"machine: {cpu_model()}, {os.cpu_count()} cores; image 1280x720 rgb8, 5 tracked queries, reliable QoS, one DDS domain on one host; Fast DDS profile: {profile}")
-    print(format_table(
-        ["precision", f"latency p50 s ({args.frames} frames)", "p95 s", "max s", f"30 Hz for {args.seconds:.0f} s: sent", "answered", "dropped", "node CPU %", "RSS MiB start / peak / end"],
-        [[r["precision"], f"{r['p50']:.3f}", f"{r['p95']:.3f}", f"{r['max']:.3f}", str(r["sent"]), str(r["answered"]), str(r["dropped"]), f"{r['cpu']:.0f}",
-          f"{r['rss_start']:.0f} / {r['rss_peak']:.0f} / {r['rss_end']:.0f}"] for r in rows],
-    ))
+    profile = (
+        os.environ.get("FASTDDS_DEFAULT_PROFILES_FILE")
+        or os.environ.get("FASTRTPS_DEFAULT_PROFILES_FILE")
+        or "none (Fast DDS defaults)"
+    )
+    print(
+        f"machine: {cpu_model()}, {os.cpu_count()} cores; image 1280x720 rgb8, 5 tracked queries, reliable QoS, "
+        f"one DDS domain on one host; Fast DDS profile: {profile}"
+    )
+    print(
+        format_table(
+            [
+                "precision",
+                f"latency p50 s ({args.frames} frames)",
+                "p95 s",
+                "max s",
+                f"30 Hz for {args.seconds:.0f} s: sent",
+                "answered",
+                "dropped",
+                "node CPU %",
+                "RSS MiB start / peak / end",
+            ],
+            [
+                [
+                    r["precision"],
+                    f"{r['p50']:.3f}",
+                    f"{r['p95']:.3f}",
+                    f"{r['max']:.3f}",
+                    str(r["sent"]),
+                    str(r["answered"]),
+                    str(r["dropped"]),
+                    f"{r['cpu']:.0f}",
+                    f"{r['rss_start']:.0f} / {r['rss_peak']:.0f} / {r['rss_end']:.0f}",
+                ]
+                for r in rows
+            ],
+        )
+    )
     return 0
 
 

@@ -11,7 +11,7 @@
   <maintainer email="threedoi-ros@example.com">threedoi_ros developers</maintainer>
   <license>MIT</license>
 
-  <!-- setup.py builds the AMX attention kernel (threedoi_ros/network/csrc) against torch's headers -->
+  <!-- setup.py builds the AMX attention kernel (threedoi_ros/network/attention/csrc) against torch's headers -->
   <build_depend>python3-torch</build_depend>
 
   <exec_depend>rclpy</exec_depend>

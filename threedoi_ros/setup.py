@@ -11,9 +11,9 @@ PACKAGE = "threedoi_ros"
 
 
 def attention_kernel() -> dict:
-    """The AMX attention kernel (threedoi_ros/network/csrc) as a torch C++ extension, on x86_64
+    """The AMX attention kernel (threedoi_ros/network/attention/csrc) as a torch C++ extension, on x86_64
     Linux where torch is importable at build time; elsewhere the package is pure Python and the
-    encoder uses torch's own fused attention (`threedoi_ros.network.amx_attention` says which)."""
+    encoder uses torch's own fused attention (`threedoi_ros.network.attention.amx` says which)."""
     if platform.system() != "Linux" or platform.machine() != "x86_64":
         return {}
     try:
@@ -23,7 +23,16 @@ def attention_kernel() -> dict:
         return {}
     # The whole file is AVX-512; the package loads it only where the CPU has AVX-512 and AMX.
     flags = ["-O3", "-fopenmp", "-Wno-unknown-pragmas", "-DCPU_CAPABILITY_AVX512", "-DCPU_CAPABILITY=AVX512"]
-    flags += ["-mavx512f", "-mavx512bw", "-mavx512vl", "-mavx512dq", "-mavx512bf16", "-mfma", "-mamx-tile", "-mamx-bf16"]
+    flags += [
+        "-mavx512f",
+        "-mavx512bw",
+        "-mavx512vl",
+        "-mavx512dq",
+        "-mavx512bf16",
+        "-mfma",
+        "-mamx-tile",
+        "-mamx-bf16",
+    ]
 
     class OptionalKernel(BuildExtension.with_options(use_ninja=False)):
         """A compiler that cannot build the kernel (too old for AMX intrinsics, say) leaves the
@@ -34,11 +43,14 @@ def attention_kernel() -> dict:
             try:
                 super().run()
             except (CCompilerError, CompileError, ExecError, LinkError, CalledProcessError, OSError) as error:
-                print(f"setup.py: the AMX attention kernel was not built ({error}); the encoder will use torch's fused attention")
+                print(
+                    f"setup.py: the AMX attention kernel was not built ({error}); "
+                    "the encoder will use torch's fused attention"
+                )
 
     kernel = CppExtension(
-        f"{PACKAGE}.network.csrc._biased_attention",
-        [f"{PACKAGE}/network/csrc/biased_attention.cpp"],
+        f"{PACKAGE}.network.attention.csrc._biased_attention",
+        [f"{PACKAGE}/network/attention/csrc/biased_attention.cpp"],
         extra_compile_args=flags,
         extra_link_args=["-fopenmp"],
     )
@@ -48,7 +60,9 @@ def attention_kernel() -> dict:
 setup(
     name=PACKAGE,
     version="0.1.0",
-    packages=find_packages(include=[PACKAGE, f"{PACKAGE}.*", "msg_adapters", "msg_adapters.*", "nodes", "nodes.*", "bags", "bags.*"]),
+    packages=find_packages(
+        include=[PACKAGE, f"{PACKAGE}.*", "msg_adapters", "msg_adapters.*", "nodes", "nodes.*", "bags", "bags.*"]
+    ),
     data_files=[
         ("share/ament_index/resource_index/packages", [f"resource/{PACKAGE}"]),
         (f"share/{PACKAGE}", ["package.xml"]),
@@ -69,5 +83,7 @@ setup(
             "threedoi = threedoi_ros.cli:main",
             "interaction_node = nodes.interaction_node:main",
         ],
+        # `threedoi bag ...`: the harness registers its own subcommand, so the core never imports it.
+        "threedoi_ros.commands": ["bag = bags.command:register"],
     },
 )

@@ -1,4 +1,4 @@
-"""The `threedoi bag ...` commands (parsers in threedoi_ros/commands/bag.py): arguments in, one
+"""The `threedoi bag ...` commands (parsers in bags/command.py): arguments in, one
 summary out, failures as ValueError / OSError that the CLI prints as one line with exit status 1.
 
 Every report records the command that made it, spelled out with every option's value, so that
@@ -12,8 +12,8 @@ import signal
 import sys
 from pathlib import Path
 
-from threedoi_ros.commands.common import CommandError
-from threedoi_ros.report import LatencySummary
+from threedoi_ros.cli.common import CommandError
+from threedoi_ros.evaluation.report import LatencySummary
 
 from .demo import run_demo
 from .evaluate import EvalOptions, EvalOutcome, evaluate, score_only

@@ -16,8 +16,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from threedoi_ros import __version__
-from threedoi_ros.files import sha256_file
-from threedoi_ros.report import ReportFiles, write_report
+from threedoi_ros.io.files import sha256_file
+from threedoi_ros.evaluation.report import ReportFiles, write_report
 
 from . import content, target, topics
 from .bagfile import bag_qos, create_bag

@@ -17,8 +17,8 @@ from pathlib import Path
 import numpy as np
 
 from msg_adapters.evaluation import parse_evaluation
-from threedoi_ros.report import LatencySummary
-from threedoi_ros.scoring import ImagePrediction, Scorer
+from threedoi_ros.evaluation.report import LatencySummary
+from threedoi_ros.evaluation.scoring import ImagePrediction, Scorer
 
 from . import topics
 from .bagfile import BagError, BagReader, open_bag

@@ -3,7 +3,7 @@
 An input bag holds camera-like topics (what a driver and a clicking user would publish) and the
 ground truth beside them; only the camera topics and the queries are ever played to the node, so
 ground-truth depth never reaches it. Every stream is reliable: a replay must not lose frames
-(ROS_NOTES.md: best effort loses most large images between processes).
+(docs/ros-conventions.md: best effort loses most large images between processes).
 """
 
 from __future__ import annotations

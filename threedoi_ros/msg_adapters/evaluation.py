@@ -15,9 +15,9 @@ from typing import Any
 
 import numpy as np
 
-from threedoi_ros.answer import FrameAnswer
+from threedoi_ros.inference.frame import FrameAnswer
 from threedoi_ros.network.config import AFFORDANCE_HEIGHT, AFFORDANCE_WIDTH, MODEL_HEIGHT, MODEL_WIDTH
-from threedoi_ros.scoring import ImagePrediction, InstancePrediction
+from threedoi_ros.evaluation.scoring import ImagePrediction, InstancePrediction
 
 SCHEMA = "threedoi_ros/evaluation"
 VERSION = 1

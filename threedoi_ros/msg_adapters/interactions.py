@@ -12,8 +12,8 @@ from typing import Any
 
 import numpy as np
 
-from threedoi_ros.answer import FrameAnswer, Lifted
-from threedoi_ros.serialize import query_json
+from threedoi_ros.inference.frame import FrameAnswer, Lifted
+from threedoi_ros.io.serialize import query_json
 
 SCHEMA = "threedoi_ros/interactions"
 VERSION = 1

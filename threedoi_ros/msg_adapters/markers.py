@@ -16,8 +16,8 @@ from geometry_msgs.msg import Point
 from std_msgs.msg import ColorRGBA
 from visualization_msgs.msg import Marker, MarkerArray
 
-from threedoi_ros.answer import FrameAnswer
-from threedoi_ros.overlay import query_color
+from threedoi_ros.inference.frame import FrameAnswer
+from threedoi_ros.render.overlay import query_color
 
 POINT_SIZE_M = 0.01
 GRASP_DIAMETER_M = 0.04

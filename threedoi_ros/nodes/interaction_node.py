@@ -28,10 +28,10 @@ from visualization_msgs.msg import MarkerArray
 
 from msg_adapters import camera_info, diagnostics, evaluation, image, interactions, markers, queries
 from msg_adapters.messages import stamp_key
-from threedoi_ros.answer import FrameAnswer, answer_frame, intrinsics_fit
+from threedoi_ros.inference.frame import FrameAnswer, answer_frame, intrinsics_fit
 from threedoi_ros.geometry import Intrinsics, LiftSettings
-from threedoi_ros.overlay import draw_overlay, heat_overlay
-from threedoi_ros.predictor import Predictor
+from threedoi_ros.render.overlay import draw_overlay, heat_overlay
+from threedoi_ros.inference.predictor import Predictor
 
 from . import parameters
 from .frames import Frame, PendingQueries, PendingQuery, StampCache

@@ -1,4 +1,4 @@
-"""An independent float64 numpy implementation of the 3DOI forward pass, written from MODEL.md and
+"""An independent float64 numpy implementation of the 3DOI forward pass, written from docs/model.md and
 SAM's published architecture, used only to check the torch network block by block.
 
 Nothing here imports threedoi_ros: it takes a state dict of numpy arrays and the raw inputs.

@@ -1,13 +1,14 @@
-"""The package's AMX attention kernel (threedoi_ros/network/csrc), as `scripts/setup` builds it."""
+"""The package's AMX attention kernel (threedoi_ros/network/attention/csrc), as `scripts/setup` builds it."""
 
 from __future__ import annotations
 
 import pytest
 import torch
 
-from threedoi_ros.network import amx_attention
-from threedoi_ros.network.image_encoder import biased_attention, rel_pos_terms
-from threedoi_ros.runtime import configure, cpu_has_amx_bf16
+from threedoi_ros.network import attention
+from threedoi_ros.network.attention import amx as amx_attention
+from threedoi_ros.network.attention.bias import rel_pos_terms
+from threedoi_ros.inference.runtime import configure, cpu_has_amx_bf16
 
 needs_kernel = pytest.mark.skipif(not amx_attention.available(), reason=f"AMX attention kernel {amx_attention.status()}")
 
@@ -105,18 +106,16 @@ def test_kernel_follows_logits_that_jump_at_every_step(start, jump):
 
 
 @needs_kernel
-@pytest.mark.parametrize("grid, spare", [(40, 0), (14, 12)], ids=["global", "window with spare keys"])
-def test_fast_attention_runs_the_kernel(monkeypatch, grid, spare):
-    """bf16 on the CPU, heads of a multiple of 32: the kernel, not torch's fused one, for global
-    attention and for windows, whose spare keys (zeros appended for the mask's sake) it drops;
-    its result unchanged by the dispatch."""
-    from threedoi_ros.network import image_encoder
-
-    monkeypatch.setattr(image_encoder, "_FUSED_CPU_ATTENTION", None)  # the folded path would fail
+@pytest.mark.parametrize("grid", [40, 14], ids=["global", "window"])
+def test_fast_attention_selects_the_kernel(grid):
+    """bf16 on the CPU, heads of a multiple of 32: the selection picks the kernel, not torch's fused
+    one, for global attention and for windows alike, with no spare keys to lay out; its result is
+    the kernel's own."""
+    backend = attention.select(torch.bfloat16, torch.device("cpu"), 32, (grid, grid), grid * grid)
+    assert (backend.name, backend.spare_keys) == ("amx kernel", 0)
     q, k, v, rel_h, rel_w = _inputs(1, 2, 32, (grid, grid), (grid, grid))
-    padded = [torch.cat([x, torch.zeros_like(x[..., :spare, :])], dim=-2) for x in (k, v)]
     with torch.inference_mode():
-        got = biased_attention(q, *padded, rel_h, rel_w)
+        got = backend.attend(q, k, v, rel_h, rel_w)
         direct = amx_attention.biased_attention(q, k, v, rel_h, rel_w)
     assert torch.equal(got, direct)
 
@@ -140,7 +139,7 @@ def test_kernel_names_what_is_wrong_with_its_inputs(change, message):
 
 @needs_kernel
 def test_bench_counts_the_kernel_as_fused_attention():
-    from threedoi_ros.benchmark import time_shares
+    from threedoi_ros.inference.benchmark import time_shares
 
     inputs = _inputs(1, 2, 64, (14, 14), (14, 14))
     with torch.inference_mode():

@@ -11,7 +11,7 @@ import cv2
 import numpy as np
 import pytest
 
-from threedoi_ros.animation import fill_part, render_motion, render_still, save_animation
+from threedoi_ros.render.animation import fill_part, render_motion, render_still, save_animation
 from threedoi_ros.cli import main
 from threedoi_ros.geometry import Intrinsics, LiftSettings, lift_interaction, lift_result, metric_depth
 
@@ -278,7 +278,7 @@ def test_cli_bad_checkpoint_and_usage_errors(tmp_path):
 
 
 def test_still_frame_is_the_overlay_with_the_message(tiny_answers, photos):
-    from threedoi_ros.overlay import draw_overlay
+    from threedoi_ros.render.overlay import draw_overlay
 
     rgb = photos[PHOTO.name]
     result = tiny_answers["fixture"]
@@ -290,20 +290,19 @@ def test_still_frame_is_the_overlay_with_the_message(tiny_answers, photos):
     assert changed.any() and ys.max() < 60 and xs.max() < 400  # only the message box, at the top left
 
 
-def test_depth_files_in_the_encodings_the_command_reads(tmp_path):
-    from threedoi_ros.commands.animate import read_depth_image
-    from threedoi_ros.commands.common import CommandError
+def test_depth_files_in_the_encodings_the_tools_read(tmp_path):
+    from threedoi_ros.io.images import ImageFileError, read_depth_file
 
     metres = np.linspace(0.5, 3.0, 12, dtype=np.float32).reshape(3, 4)
     np.save(tmp_path / "d.npy", metres)
     cv2.imwrite(str(tmp_path / "d.tiff"), metres)
     cv2.imwrite(str(tmp_path / "d.png"), np.round(metres * 1000).astype(np.uint16))
-    np.testing.assert_array_equal(read_depth_image(str(tmp_path / "d.npy")), metres)
-    np.testing.assert_array_equal(read_depth_image(str(tmp_path / "d.tiff")), metres)
-    assert read_depth_image(str(tmp_path / "d.png")).dtype == np.uint16
+    np.testing.assert_array_equal(read_depth_file(str(tmp_path / "d.npy")), metres)
+    np.testing.assert_array_equal(read_depth_file(str(tmp_path / "d.tiff")), metres)
+    assert read_depth_file(str(tmp_path / "d.png")).dtype == np.uint16
     np.save(tmp_path / "pickled.npy", np.array([{"not": "an array"}], dtype=object))
-    with pytest.raises(CommandError, match="not a plain numpy array"):
-        read_depth_image(str(tmp_path / "pickled.npy"))
+    with pytest.raises(ImageFileError, match="not a plain numpy array"):
+        read_depth_file(str(tmp_path / "pickled.npy"))
     cv2.imwrite(str(tmp_path / "rgb.png"), np.zeros((3, 4, 3), np.uint8))
-    with pytest.raises(CommandError, match="one channel"):
-        read_depth_image(str(tmp_path / "rgb.png"))
+    with pytest.raises(ImageFileError, match="one channel"):
+        read_depth_file(str(tmp_path / "rgb.png"))

@@ -28,7 +28,7 @@ from nodes.launcher import NodeProcess
 from ros_helpers import install_env, new_domain_id
 from threedoi_ros import Predictor
 from threedoi_ros.dataset import load_split
-from threedoi_ros.scoring import ImagePrediction, Scorer
+from threedoi_ros.evaluation.scoring import ImagePrediction, Scorer
 
 pytestmark = pytest.mark.ros
 

@@ -10,14 +10,18 @@ import pytest
 import torch
 
 import reference as ref
-from threedoi_ros.axis import decode_axis, encode_axis
+from threedoi_ros.heads import decode_axis, encode_axis
 from threedoi_ros.checkpoint import synthetic_state_dict
 from threedoi_ros.network.config import TINY
-from threedoi_ros.network.image_encoder import Attention, ImageEncoderViT, PatchEmbed, biased_attention, filled_tokens, folded_attention, masked_attention, rel_pos_terms, spare_keys, window_partition, window_unpartition
+from threedoi_ros.network import attention
+from threedoi_ros.network.attention.bias import rel_pos_terms
+from threedoi_ros.network.attention.folded import folded_attention
+from threedoi_ros.network.attention.masked import masked_attention, spare_keys
+from threedoi_ros.network.image_encoder import Attention, ImageEncoderViT, PatchEmbed, filled_tokens, window_partition, window_unpartition
 from threedoi_ros.network.prompt_encoder import PromptEncoder
-from threedoi_ros.postprocess import box_from_mask, low_res_to_model_frame, resize_maps
-from threedoi_ros.preprocess import image_to_input, points_to_model
-from threedoi_ros.properties import ARTICULATION, Classification
+from threedoi_ros.inference.postprocess import box_from_mask, low_res_to_model_frame, resize_maps
+from threedoi_ros.inference.preprocess import image_to_input, points_to_model
+from threedoi_ros.heads import ARTICULATION, Classification
 
 
 def _prompt_encoder_with_known_matrix() -> PromptEncoder:
@@ -121,16 +125,19 @@ def test_windows_attend_from_their_filled_part_only(dtype):
     attention (every key, padded or not, still attended): the float64 exact path and the bf16
     one, whose mask is a product and whose keys include spare ones."""
     torch.manual_seed(4)
-    attention = Attention(32, 2, (7, 7), window=7).to(dtype)
+    layer = Attention(32, 2, (7, 7), window=7).to(dtype)
     with torch.no_grad():
-        for table in (attention.rel_pos_h, attention.rel_pos_w):
+        for table in (layer.rel_pos_h, layer.rel_pos_w):
             table.normal_()
-    qkv = torch.randn(3, 49 + spare_keys(49, dtype), 96, dtype=dtype)
+    backend = attention.select(dtype, torch.device("cpu"), 16, (7, 7), 49)
+    assert backend.name == "masked" and backend.spare_keys == spare_keys(49, dtype)
+    qkv = torch.randn(3, 49 + backend.spare_keys, 96, dtype=dtype)
     with torch.inference_mode():
-        whole = attention._attend(qkv, (7, 7))
+        whole = layer._attend(backend, qkv, (7, 7))
         for filled in ((7, 3), (2, 7), (2, 3)):
             expected = filled_tokens(whole, (7, 7), filled)
-            torch.testing.assert_close(attention._attend(qkv, (7, 7), filled), expected, **({"rtol": 1e-12, "atol": 1e-12} if dtype == torch.float64 else {}))
+            tolerance = {"rtol": 1e-12, "atol": 1e-12} if dtype == torch.float64 else {}
+            torch.testing.assert_close(layer._attend(backend, qkv, (7, 7), filled), expected, **tolerance)
 
 
 @pytest.mark.parametrize(
@@ -156,7 +163,7 @@ def test_axis_decode_known_lines(params, center, expected):
 
 def test_axis_head_output_is_normalised_before_decoding():
     """The head's (a, b) is scaled to unit length first, r is not: (0, 3, -0.2) is x = 0.3."""
-    from threedoi_ros.axis import decode_axis_head
+    from threedoi_ros.heads import decode_axis_head
 
     seg = decode_axis_head(np.array([[0.0, 3.0, -0.2], [0.0, 0.001, 0.1]]), np.array([[0.5, 0.5], [0.25, 0.75]]))
     np.testing.assert_allclose(seg[0][[0, 2]], [0.3, 0.3], atol=1e-4)
@@ -383,16 +390,17 @@ def test_fast_global_attention_folds_by_quadrants_where_the_grid_halves(monkeypa
     """bf16 on the CPU, longer than a window: four calls of the CPU kernel, one per quadrant,
     where the grid's sides are even, else the whole fold through the generic entry point; the
     result equals the float64 softmax either way."""
-    from threedoi_ros.network import image_encoder
+    from threedoi_ros.network.attention import folded
 
     calls = []
-    kernel = image_encoder._FUSED_CPU_ATTENTION
-    monkeypatch.setattr(image_encoder, "_FUSED_CPU_ATTENTION", lambda *args, **kwargs: calls.append(args[1].shape[-2]) or kernel(*args, **kwargs))
+    kernel = folded.FUSED_CPU_ATTENTION
+    monkeypatch.setattr(folded, "FUSED_CPU_ATTENTION", lambda *args, **kwargs: calls.append(args[1].shape[-2]) or kernel(*args, **kwargs))
     torch.manual_seed(1)
     length = grid * grid
     q, k, v = (torch.randn(1, 2, length, 16).bfloat16() for _ in range(3))
     rel_h, rel_w = (torch.randn(1, 2, grid, grid, grid).bfloat16() for _ in range(2))
-    got = biased_attention(q, k, v, rel_h, rel_w)
+    backend = attention.select(torch.bfloat16, torch.device("cpu"), 16, (grid, grid), length)
+    got = backend.attend(q, k, v, rel_h, rel_w)
     assert calls == [length // 4] * kernel_calls  # each call sees one quadrant's keys
     rows, cols = torch.arange(length) // grid, torch.arange(length) % grid
     bias = rel_h.double().flatten(2, 3)[..., rows] + rel_w.double().flatten(2, 3)[..., cols]
@@ -499,3 +507,16 @@ def test_encoder_takes_the_rows_of_padding_alone_from_an_input_of_zeros():
     assert encoder._rows_with_content(1024) == 64 and encoder._rows_with_content(224) == 14
     with pytest.raises(ValueError, match="content_rows: expected 1 to 1024 pixel rows, got 0"):
         encoder(image, content_rows=0)
+
+
+def test_the_selection_picks_one_back_end_per_block_and_says_what_keys_it_needs():
+    """The exact path always masks; the fast path folds long (global) sequences, by quadrants on the
+    CPU where the grid's sides are even, and masks windows with spare keys to a multiple of 16."""
+    cpu, cuda = torch.device("cpu"), torch.device("cuda")  # a device name only: nothing runs on it
+    exact = attention.select(torch.float32, cpu, 64, (64, 64), 4096)
+    assert (exact.name, exact.spare_keys) == ("masked", 0)
+    window = attention.select(torch.float16, cpu, 64, (14, 14), 196)
+    assert (window.name, window.spare_keys) == ("masked", 12)
+    assert attention.select(torch.float16, cpu, 64, (64, 64), 4096).name == "folded by quadrants"
+    assert attention.select(torch.float16, cpu, 64, (63, 64), 4032).name == "folded"
+    assert attention.select(torch.float16, cuda, 64, (64, 64), 4096).name == "folded"

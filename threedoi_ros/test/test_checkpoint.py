@@ -12,7 +12,7 @@ import torch
 
 from threedoi_ros import CheckpointError, Predictor
 from threedoi_ros.checkpoint import load_network, make_test_checkpoint, read_state_dict
-from threedoi_ros.files import sha256_file
+from threedoi_ros.io.files import sha256_file
 from threedoi_ros.network.config import TINY
 
 from conftest import PHOTOS

@@ -11,7 +11,7 @@ import cv2
 import numpy as np
 import pytest
 
-from threedoi_ros.files import sha256_file
+from threedoi_ros.io.files import sha256_file
 
 from conftest import PHOTOS
 

@@ -29,8 +29,8 @@ from threedoi_ros.dataset import (
     write_depth,
     write_split,
 )
-from threedoi_ros.preprocess import points_to_model
-from threedoi_ros.properties import ACTION, ARTICULATION, MOVABLE, RIGID
+from threedoi_ros.inference.preprocess import points_to_model
+from threedoi_ros.heads import ACTION, ARTICULATION, MOVABLE, RIGID
 
 DATA = Path(__file__).resolve().parent / "data"
 ANNOTATIONS = DATA / "annotations.json"

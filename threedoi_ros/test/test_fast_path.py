@@ -11,9 +11,9 @@ import pytest
 import torch
 
 from threedoi_ros import Predictor
-from threedoi_ros.benchmark import compare, encoder_flops, time_shares
+from threedoi_ros.inference.benchmark import compare, encoder_flops, time_shares
 from threedoi_ros.network.transformer import Attention, reduced_precision_products
-from threedoi_ros.runtime import configure, cpu_has_amx_bf16, keep_freed_memory, physical_cores, resolve_precision
+from threedoi_ros.inference.runtime import configure, cpu_has_amx_bf16, keep_freed_memory, physical_cores, resolve_precision
 
 
 THREEDOI = str(Path(sys.executable).parent / "threedoi")

@@ -12,8 +12,8 @@ from pathlib import Path
 
 import pytest
 
-from threedoi_ros.files import sha256_file
-from threedoi_ros.weights import DownloadError, ServerRefused, fetch_weights, partial_path
+from threedoi_ros.io.files import sha256_file
+from threedoi_ros.checkpoint.download import DownloadError, ServerRefused, fetch_weights, partial_path
 
 THREEDOI = str(Path(sys.executable).parent / "threedoi")
 
@@ -142,7 +142,7 @@ def test_cli_fetch_weights(server, tiny_checkpoint, tmp_path):
 
 
 def test_default_destination_is_the_user_cache(monkeypatch, tmp_path):
-    from threedoi_ros.weights import default_destination
+    from threedoi_ros.checkpoint.download import default_destination
 
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
     assert default_destination() == tmp_path / "threedoi_ros" / "checkpoint_20230515.pth"

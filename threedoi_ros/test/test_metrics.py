@@ -11,8 +11,8 @@ import pytest
 import torch
 from torch.nn import functional as F
 
-from threedoi_ros import metrics
-from threedoi_ros.axis import encode_axis
+from threedoi_ros.evaluation import metrics
+from threedoi_ros.heads import encode_axis
 from threedoi_ros.dataset import affordance_map, polygon_mask
 
 # ---------------------------------------------------------------- box and mask IoU

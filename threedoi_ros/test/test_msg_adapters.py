@@ -17,8 +17,8 @@ import geometry_scenes as scenes
 from msg_adapters import camera_info, evaluation, image, interactions, markers, queries
 from msg_adapters.messages import make_message
 from nodes import parameters
-from threedoi_ros.answer import FrameAnswer, Lifted, answer_frame
-from threedoi_ros.overlay import label_image
+from threedoi_ros.inference.frame import FrameAnswer, Lifted, answer_frame
+from threedoi_ros.render.overlay import label_image
 from threedoi_ros.geometry import lift_interaction
 
 from conftest import REPO

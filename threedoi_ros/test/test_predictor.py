@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from threedoi_ros import Predictor
-from threedoi_ros.properties import HEADS
+from threedoi_ros.heads import HEADS
 
 from conftest import PHOTOS
 

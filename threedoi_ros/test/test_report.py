@@ -11,11 +11,11 @@ import cv2
 import numpy as np
 import pytest
 
-from threedoi_ros.axis import encode_axis
+from threedoi_ros.heads import encode_axis
 from threedoi_ros.dataset import parse_entry, rasterize
-from threedoi_ros.metrics import box_centers
-from threedoi_ros.report import PUBLISHED, LatencySummary, contact_sheet, published_numbers, write_report
-from threedoi_ros.scoring import INSTANCE_COLUMNS, ImagePrediction, InstancePrediction, Scorer
+from threedoi_ros.evaluation.metrics import box_centers
+from threedoi_ros.evaluation.report import PUBLISHED, LatencySummary, contact_sheet, published_numbers, write_report
+from threedoi_ros.evaluation.scoring import INSTANCE_COLUMNS, ImagePrediction, InstancePrediction, Scorer
 
 VERSIONS = {"threedoi_ros": "0.1.0", "checkpoint_sha256": "ab" * 32}
 COMMAND = ["threedoi", "bag", "eval", "bags/demo", "--out", "results dir"]

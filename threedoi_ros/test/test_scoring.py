@@ -9,12 +9,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from threedoi_ros.axis import encode_axis
+from threedoi_ros.heads import encode_axis
 from threedoi_ros.dataset import depth_to_model_frame, load_split, parse_entry, rasterize, write_demo_datasets
-from threedoi_ros.metrics import box_centers
-from threedoi_ros.postprocess import box_from_mask
-from threedoi_ros.properties import ACTION, ARTICULATION, MOVABLE, RIGID
-from threedoi_ros.scoring import (
+from threedoi_ros.evaluation.metrics import box_centers
+from threedoi_ros.inference.postprocess import box_from_mask
+from threedoi_ros.heads import ACTION, ARTICULATION, MOVABLE, RIGID
+from threedoi_ros.evaluation.scoring import (
     COLUMNS,
     ImagePrediction,
     InstancePrediction,

@@ -4,8 +4,8 @@ Nothing in this package imports ROS; the node and message conversions live besid
 """
 
 from .checkpoint import CheckpointError
-from .predictor import Predictor
-from .results import AxisPrediction, QueryResult
+from .inference.predictor import Predictor
+from .inference.results import AxisPrediction, QueryResult
 
 __all__ = ["AxisPrediction", "CheckpointError", "Predictor", "QueryResult"]
 __version__ = "0.1.0"

@@ -1,8 +1,16 @@
 """The authors' 3DOI / WHIRL annotation layout: reading, checking, writing, and ground truth in the model frame."""
 
-from .annotation import CLASSES, DatasetError, ImageAnnotation, Instance, image_source, parse_entry, parse_instance
+from .annotation import DatasetError, ImageAnnotation, Instance, image_source, parse_entry, parse_instance
 from .demo import synthetic_room_depth, write_demo_datasets
-from .groundtruth import InstanceGroundTruth, affordance_map, depth_to_model_frame, draw_gaussian, gaussian_kernel, polygon_mask, rasterize
+from .groundtruth import (
+    InstanceGroundTruth,
+    affordance_map,
+    depth_to_model_frame,
+    draw_gaussian,
+    gaussian_kernel,
+    polygon_mask,
+    rasterize,
+)
 from .layout import (
     DatasetImage,
     DatasetSplit,
@@ -15,12 +23,10 @@ from .layout import (
     read_depth,
     read_image,
     write_depth,
-    write_image_file,
     write_split,
 )
 
 __all__ = [
-    "CLASSES",
     "DatasetError",
     "DatasetImage",
     "DatasetSplit",
@@ -47,6 +53,5 @@ __all__ = [
     "synthetic_room_depth",
     "write_demo_datasets",
     "write_depth",
-    "write_image_file",
     "write_split",
 ]

@@ -1,4 +1,4 @@
-"""One annotated image in the authors' format (DATASET.md), parsed into checked, immutable values.
+"""One annotated image in the authors' format (docs/dataset.md), parsed into checked, immutable values.
 
 The authors' files hold plain dicts; a typo in one of them would otherwise surface as a wrong
 score far from its cause, so every field is checked here and a bad one is reported with the
@@ -11,22 +11,19 @@ import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
+from ..heads import ACTION, HEADS
 from ..network.config import MODEL_HEIGHT, MODEL_WIDTH
-from ..properties import ACTION, ARTICULATION, MOVABLE, RIGID
 
 NOT_ANNOTATED = "n/a"
 
-# Label strings of the annotation files -> class index of each head (MODEL.md order). The files
-# spell the free action both "free" and "free movement".
+# Label strings of the annotation files -> class index of each head (`heads.HEADS` order). The
+# files spell the free action both "free" and "free movement".
 LABELS: dict[str, dict[str, int]] = {
-    "movable": {name: i for i, name in enumerate(MOVABLE)},
-    "rigid": {name: i for i, name in enumerate(RIGID)},
-    "articulation": {name: i for i, name in enumerate(ARTICULATION)},
-    "action": {**{name: i for i, name in enumerate(ACTION)}, "free movement": ACTION.index("free")},
+    head: {name: i for i, name in enumerate(classes)} for head, classes in HEADS.items()
 }
+LABELS["action"]["free movement"] = ACTION.index("free")
 # The file's key for each head (the authors call the articulation "kinematic").
 LABEL_KEYS = {"movable": "movable", "rigid": "rigid", "articulation": "kinematic", "action": "pull_or_push"}
-CLASSES = {"movable": MOVABLE, "rigid": RIGID, "articulation": ARTICULATION, "action": ACTION}
 
 # Normalised coordinates may overshoot [0, 1] by this much (annotation tools round at borders).
 COORD_TOLERANCE = 1e-3
@@ -82,7 +79,7 @@ class Instance:
 
         def name(head: str) -> str:
             index = self.label(head)
-            return NOT_ANNOTATED if index is None else CLASSES[head][index]
+            return NOT_ANNOTATED if index is None else HEADS[head][index]
 
         return {
             "keypoint": list(self.keypoint),

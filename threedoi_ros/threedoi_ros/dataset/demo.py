@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..image_file import read_rgb
+from ..io.images import read_rgb
 from .layout import INVALID_DEPTH, DepthGroundTruth, SplitImage, write_split
 
 
@@ -58,7 +58,9 @@ def _depth_for(photo: Path, entry: Mapping) -> DepthGroundTruth | None:
     return synthetic_room_depth(_photo_size(photo), **params)
 
 
-def write_demo_datasets(annotations: str | os.PathLike, photos: str | os.PathLike, root: str | os.PathLike) -> tuple[tuple[str, str], ...]:
+def write_demo_datasets(
+    annotations: str | os.PathLike, photos: str | os.PathLike, root: str | os.PathLike
+) -> tuple[tuple[str, str], ...]:
     """Write every (dataset, split) listed in `annotations` under `root`; returns them in file order.
 
     `photos` is the folder holding the photos the file names (test/data/images).

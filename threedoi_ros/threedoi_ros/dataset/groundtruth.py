@@ -36,7 +36,9 @@ class InstanceGroundTruth:
         return int(self.mask.sum()) > MIN_MASK_PIXELS
 
 
-def polygon_mask(polygon: tuple[tuple[float, float], ...], size: tuple[int, int] = (MODEL_HEIGHT, MODEL_WIDTH)) -> np.ndarray:
+def polygon_mask(
+    polygon: tuple[tuple[float, float], ...], size: tuple[int, int] = (MODEL_HEIGHT, MODEL_WIDTH)
+) -> np.ndarray:
     """(height, width) bool mask of a normalised polygon: scale, truncate to int, COCO fill."""
     height, width = size
     if not polygon:
@@ -72,7 +74,9 @@ def draw_gaussian(heatmap: np.ndarray, center: tuple[int, int], radius: int = AF
     np.maximum(region, patch, out=region)
 
 
-def affordance_map(point: tuple[float, float], size: tuple[int, int] = (AFFORDANCE_HEIGHT, AFFORDANCE_WIDTH)) -> np.ndarray:
+def affordance_map(
+    point: tuple[float, float], size: tuple[int, int] = (AFFORDANCE_HEIGHT, AFFORDANCE_WIDTH)
+) -> np.ndarray:
     """(192, 256) float32 map with the bump at (int(x * 256), int(y * 192))."""
     height, width = size
     heatmap = np.zeros(size, dtype=np.float32)

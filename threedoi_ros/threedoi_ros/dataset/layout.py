@@ -27,8 +27,8 @@ import cv2
 import numpy as np
 import torch
 
-from ..files import atomic_path, write_text_atomic
-from ..image_file import ImageFileError, read_rgb
+from ..io.files import atomic_path, write_text_atomic
+from ..io.images import ImageFileError, read_rgb, write_image_file
 from .annotation import DatasetError, ImageAnnotation, image_source, parse_entry
 
 SPLITS = ("train", "val", "test")
@@ -107,7 +107,9 @@ def read_depth(files: DepthFiles, image: str) -> DepthGroundTruth:
     depth = _read_png(files.depth, image, "depth").astype(np.float64) / DEPTH_UNITS_PER_METRE
     mask = _read_png(files.mask, image, "depth valid mask")
     if mask.shape != depth.shape:
-        raise DatasetError(image, f"depth valid mask is {mask.shape[1]}x{mask.shape[0]}, depth is {depth.shape[1]}x{depth.shape[0]}")
+        raise DatasetError(
+            image, f"depth valid mask is {mask.shape[1]}x{mask.shape[0]}, depth is {depth.shape[1]}x{depth.shape[0]}"
+        )
     depth[mask < VALID_THRESHOLD] = INVALID_DEPTH
     fov = None
     if files.point_info.is_file():
@@ -163,7 +165,9 @@ def _load_entries(path: Path) -> list:
     try:
         entries = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:  # torch raises many types for a corrupt or unsafe file
-        raise ValueError(f"annotations: cannot load {path} with weights_only=True ({str(exc).splitlines()[0]})") from None
+        raise ValueError(
+            f"annotations: cannot load {path} with weights_only=True ({str(exc).splitlines()[0]})"
+        ) from None
     if not isinstance(entries, list):
         raise ValueError(f"annotations: {path} holds a {type(entries).__name__}, expected a list of image entries")
     return entries
@@ -181,7 +185,13 @@ def _locate(annotation: ImageAnnotation, root: Path, dataset: str, depth_root: P
     return DatasetImage(annotation, dataset, path, files)
 
 
-def load_split(root: str | os.PathLike, dataset: str, split: str, skip_bad: bool = False, depth_root: str | os.PathLike | None = None) -> DatasetSplit:
+def load_split(
+    root: str | os.PathLike,
+    dataset: str,
+    split: str,
+    skip_bad: bool = False,
+    depth_root: str | os.PathLike | None = None,
+) -> DatasetSplit:
     """Read and check one split; the first bad entry raises DatasetError unless `skip_bad` collects it.
 
     A missing or unloadable data_<split>.pt is always an error (ValueError).
@@ -219,27 +229,21 @@ def write_depth(depth_root: str | os.PathLike, image_name: str, depth: DepthGrou
     """Omnidata files for one Taskonomy image: depth * 512 as uint16, mask 255/0, point_info."""
     files = omnidata_files(depth_root, image_name)
     if files is None:
-        raise ValueError(f"{image_name}: metric depth can only be stored for taskonomy_<scene>_point_<p>_view_<v>_... names")
+        raise ValueError(
+            f"{image_name}: metric depth can only be stored for taskonomy_<scene>_point_<p>_view_<v>_... names"
+        )
     metres = np.asarray(depth.metres, dtype=np.float64)
     valid = np.isfinite(metres) & (metres >= 0)
     units = np.where(valid, np.round(metres * DEPTH_UNITS_PER_METRE), 0)
     if units.max(initial=0) > np.iinfo(np.uint16).max:
-        raise ValueError(f"{image_name}: depth beyond {np.iinfo(np.uint16).max / DEPTH_UNITS_PER_METRE:.0f} m cannot be stored")
+        raise ValueError(
+            f"{image_name}: depth beyond {np.iinfo(np.uint16).max / DEPTH_UNITS_PER_METRE:.0f} m cannot be stored"
+        )
     write_image_file(files.depth, units.astype(np.uint16))
     write_image_file(files.mask, np.where(valid, 255, 0).astype(np.uint8))
     info = {} if depth.fov_rad is None else {"field_of_view_rads": float(depth.fov_rad)}
     write_text_atomic(files.point_info, json.dumps(info))
     return files
-
-
-def write_image_file(dest: str | os.PathLike, pixels: np.ndarray) -> None:
-    """Encode pixels (BGR, or one channel of uint8/uint16) in the format of dest's extension, atomically."""
-    dest = Path(dest)
-    ok, encoded = cv2.imencode(dest.suffix.lower() or ".png", pixels)
-    if not ok:
-        raise ValueError(f"cannot encode {dest.name}")
-    with atomic_path(dest) as tmp:
-        tmp.write_bytes(encoded.tobytes())
 
 
 def _check_image(name: str, image: Path | np.ndarray) -> None:
@@ -266,7 +270,13 @@ def _plain(entry: Mapping, position: int) -> dict:
         raise DatasetError(f"entry {position}", f"not plain data ({exc})") from None
 
 
-def write_split(root: str | os.PathLike, dataset: str, split: str, images: Sequence[SplitImage], depth_root: str | os.PathLike | None = None) -> Path:
+def write_split(
+    root: str | os.PathLike,
+    dataset: str,
+    split: str,
+    images: Sequence[SplitImage],
+    depth_root: str | os.PathLike | None = None,
+) -> Path:
     """Write one split in the authors' layout; returns the data_<split>.pt path.
 
     Every entry is checked first (DatasetError names the bad one, nothing is written); each file is
@@ -278,10 +288,14 @@ def write_split(root: str | os.PathLike, dataset: str, split: str, images: Seque
     depth_root = Path(depth_root) if depth_root is not None else root / "omnidata_filtered"
     entries = []
     for position, item in enumerate(images):
-        raw = _plain(item.annotation.to_dict() if isinstance(item.annotation, ImageAnnotation) else item.annotation, position)
+        raw = _plain(
+            item.annotation.to_dict() if isinstance(item.annotation, ImageAnnotation) else item.annotation, position
+        )
         name = parse_entry(raw, position).name
         if item.depth is not None and omnidata_files(depth_root, name) is None:
-            raise DatasetError(name, "metric depth can only be stored for taskonomy_<scene>_point_<p>_view_<v>_... names")
+            raise DatasetError(
+                name, "metric depth can only be stored for taskonomy_<scene>_point_<p>_view_<v>_... names"
+            )
         _check_image(name, item.image)
         entries.append(raw)
     if len({e["img_name"] for e in entries}) != len(entries):

@@ -11,7 +11,24 @@ from .motion import MotionProposal, RotationAxis, rotation_motion, translation_m
 from .plane import Plane, fit_plane
 
 __all__ = [
-    "DEFAULT_HFOV_RAD", "Grasp", "Interaction3D", "Intrinsics", "LiftSettings", "MetricDepth", "MotionProposal",
-    "Plane", "RotationAxis", "check_registered_size", "fit_depth", "fit_plane", "lift_axis", "lift_interaction",
-    "lift_result", "metric_depth", "prior_depth", "rotation_motion", "sensor_depth_to_metres", "translation_motion",
+    "DEFAULT_HFOV_RAD",
+    "Grasp",
+    "Interaction3D",
+    "Intrinsics",
+    "LiftSettings",
+    "MetricDepth",
+    "MotionProposal",
+    "Plane",
+    "RotationAxis",
+    "check_registered_size",
+    "fit_depth",
+    "fit_plane",
+    "lift_axis",
+    "lift_interaction",
+    "lift_result",
+    "metric_depth",
+    "prior_depth",
+    "rotation_motion",
+    "sensor_depth_to_metres",
+    "translation_motion",
 ]

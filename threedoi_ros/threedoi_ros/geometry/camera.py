@@ -52,10 +52,16 @@ class Intrinsics:
         if not np.isfinite(matrix).all():
             raise ValueError("intrinsics: camera matrix has non-finite entries")
         if not np.allclose(matrix[2], (0.0, 0.0, 1.0)):
-            raise ValueError(f"intrinsics: not a pinhole camera matrix (last row {matrix[2].tolist()}, expected [0, 0, 1])")
+            raise ValueError(
+                f"intrinsics: not a pinhole camera matrix (last row {matrix[2].tolist()}, expected [0, 0, 1])"
+            )
         if abs(matrix[0, 1]) > 1e-6 * abs(matrix[0, 0]) or abs(matrix[1, 0]) > 1e-6 * abs(matrix[1, 1]):
-            raise ValueError(f"intrinsics: skewed camera matrices are not supported (K[0,1]={matrix[0, 1]}, K[1,0]={matrix[1, 0]})")
-        return cls(float(matrix[0, 0]), float(matrix[1, 1]), float(matrix[0, 2]), float(matrix[1, 2]), int(width), int(height))
+            raise ValueError(
+                f"intrinsics: skewed camera matrices are not supported (K[0,1]={matrix[0, 1]}, K[1,0]={matrix[1, 0]})"
+            )
+        return cls(
+            float(matrix[0, 0]), float(matrix[1, 1]), float(matrix[0, 2]), float(matrix[1, 2]), int(width), int(height)
+        )
 
     @classmethod
     def default(cls, width: int, height: int, hfov_rad: float = DEFAULT_HFOV_RAD) -> Intrinsics:
@@ -110,14 +116,21 @@ class Intrinsics:
         """
         sx, sy = width / self.width, height / self.height
         return Intrinsics(
-            self.fx * sx, self.fy * sy, (self.cx + 0.5) * sx - 0.5, (self.cy + 0.5) * sy - 0.5,
-            int(width), int(height), self.calibrated,
+            self.fx * sx,
+            self.fy * sy,
+            (self.cx + 0.5) * sx - 0.5,
+            (self.cy + 0.5) * sy - 0.5,
+            int(width),
+            int(height),
+            self.calibrated,
         )
 
     def rays(self, pixels: np.ndarray) -> np.ndarray:
         """(N, 2) pixels -> (N, 3) float64 viewing directions scaled to z = 1."""
         pixels = np.asarray(pixels, dtype=np.float64).reshape(-1, 2)
-        return np.stack([(pixels[:, 0] - self.cx) / self.fx, (pixels[:, 1] - self.cy) / self.fy, np.ones(len(pixels))], axis=1)
+        return np.stack(
+            [(pixels[:, 0] - self.cx) / self.fx, (pixels[:, 1] - self.cy) / self.fy, np.ones(len(pixels))], axis=1
+        )
 
     def back_project(self, pixels: np.ndarray, depth_m: np.ndarray) -> np.ndarray:
         """(N, 2) pixels with depth along z (as depth images store it) -> (N, 3) points in metres."""

@@ -9,7 +9,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..postprocess import resize_maps
+from ..inference.postprocess import resize_maps
 
 # The authors' demo without metric depth: metres = raw * 0.945 + 0.658, on the raw (unclamped) output.
 PRIOR_SCALE = 0.945
@@ -101,13 +101,17 @@ def fit_depth(relative: np.ndarray, sensor: np.ndarray, min_valid_pixels: int = 
         raise ValueError("depth fit: the predicted depth is constant over the valid pixels; scale is undetermined")
     scale, shift, inliers = _robust_line_fit(p, g)
     if not scale > 0:
-        raise ValueError(f"depth fit: fitted scale {scale:.4g} is not positive (is the depth image registered to the colour image?)")
+        raise ValueError(
+            f"depth fit: fitted scale {scale:.4g} is not positive (is the depth image registered to the colour image?)"
+        )
     residual = float(np.sqrt(np.mean((scale * p[inliers] + shift - g[inliers]) ** 2)))
     metres = (relative * np.float32(scale) + np.float32(shift)).astype(np.float32)
     return MetricDepth(metres, True, float(scale), float(shift), residual, count, float(inliers.mean()))
 
 
-def metric_depth(relative: np.ndarray, sensor: np.ndarray | None = None, min_valid_pixels: int = MIN_FIT_PIXELS) -> MetricDepth:
+def metric_depth(
+    relative: np.ndarray, sensor: np.ndarray | None = None, min_valid_pixels: int = MIN_FIT_PIXELS
+) -> MetricDepth:
     """`fit_depth` when a sensor depth image is given, else `prior_depth`."""
     if sensor is None:
         return prior_depth(relative)

@@ -17,9 +17,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..affordance import cell_to_pixel, peak_cell
-from ..properties import ARTICULATION, MOVABLE
-from ..results import QueryResult
+from ..heads import ARTICULATION, MOVABLE, cell_to_pixel, peak_cell
+from ..inference.results import QueryResult
 from .camera import Intrinsics
 from .motion import (
     DEFAULT_STEPS,
@@ -64,7 +63,10 @@ class LiftSettings:
         if int(self.steps) != self.steps or self.steps < 2:
             problems.append(f"steps must be an integer >= 2 (got {self.steps})")
         if not (self.max_rotation_rad > 0 and self.max_translation_m > 0):
-            problems.append(f"max_rotation_rad and max_translation_m must be positive (got {self.max_rotation_rad}, {self.max_translation_m})")
+            problems.append(
+                "max_rotation_rad and max_translation_m must be positive "
+                f"(got {self.max_rotation_rad}, {self.max_translation_m})"
+            )
         if not (self.flat_affordance >= 0 and self.min_mask_width_px >= 0):
             problems.append("flat_affordance and min_mask_width_px must be >= 0")
         if problems:
@@ -108,11 +110,19 @@ class Interaction3D:
         return self.reason is None
 
 
-def lift_result(result: QueryResult, depth_m: np.ndarray, intrinsics: Intrinsics, settings: LiftSettings = LiftSettings()) -> Interaction3D:
+def lift_result(
+    result: QueryResult, depth_m: np.ndarray, intrinsics: Intrinsics, settings: LiftSettings = LiftSettings()
+) -> Interaction3D:
     """`lift_interaction` with the primitives of a predictor's QueryResult."""
     return lift_interaction(
-        result.mask, depth_m, intrinsics, result.articulation.label,
-        affordance=result.affordance, axis_segment_px=result.axis.segment, movable=result.movable.label, settings=settings,
+        result.mask,
+        depth_m,
+        intrinsics,
+        result.articulation.label,
+        affordance=result.affordance,
+        axis_segment_px=result.axis.segment,
+        movable=result.movable.label,
+        settings=settings,
     )
 
 
@@ -152,20 +162,31 @@ def lift_interaction(
         grasp = Grasp(grasp_pixel, grasp_m, grasp_source)
 
     part = (articulation, movable, pixels.astype(np.float32), points.astype(np.float32), plane, grasp)
-    if reason is not None or plane is None or grasp is None or grasp.point_m is None or movable == FIXTURE or articulation == FREEFORM:
+    if (
+        reason is not None
+        or plane is None
+        or grasp is None
+        or grasp.point_m is None
+        or movable == FIXTURE
+        or articulation == FREEFORM
+    ):
         return Interaction3D(*part, axis=None, direction=None, motion=None, reason=reason)
     if articulation == TRANSLATION:
         motion = translation_motion(plane.normal, points, grasp.point_m, settings.steps, settings.max_translation_m)
         return Interaction3D(*part, axis=None, direction=plane.normal, motion=motion, reason=None)
     try:
-        axis = lift_axis(axis_segment_px, plane, intrinsics, _on_plane(points.mean(axis=0), plane), settings.min_view_angle_rad)
+        axis = lift_axis(
+            axis_segment_px, plane, intrinsics, _on_plane(points.mean(axis=0), plane), settings.min_view_angle_rad
+        )
     except ValueError as exc:
         return Interaction3D(*part, axis=None, direction=None, motion=None, reason=str(exc))
     motion = rotation_motion(axis, points, grasp.point_m, settings.steps, settings.max_rotation_rad)
     return Interaction3D(*part, axis=axis, direction=None, motion=motion, reason=None)
 
 
-def _part_points(mask: np.ndarray, depth_m: np.ndarray, intrinsics: Intrinsics, settings: LiftSettings) -> tuple[np.ndarray, np.ndarray, str | None]:
+def _part_points(
+    mask: np.ndarray, depth_m: np.ndarray, intrinsics: Intrinsics, settings: LiftSettings
+) -> tuple[np.ndarray, np.ndarray, str | None]:
     """(P, 2) pixels and (P, 3) metres of the mask pixels with valid depth, evenly subsampled; or why none.
 
     Works on whole-image masks (NaN fails both comparisons), so only the kept pixels are indexed.
@@ -186,7 +207,9 @@ def _part_points(mask: np.ndarray, depth_m: np.ndarray, intrinsics: Intrinsics, 
     return pixels, points, None
 
 
-def lift_axis(segment_px: np.ndarray, plane: Plane, intrinsics: Intrinsics, part_m: np.ndarray, min_view_angle_rad: float) -> RotationAxis:
+def lift_axis(
+    segment_px: np.ndarray, plane: Plane, intrinsics: Intrinsics, part_m: np.ndarray, min_view_angle_rad: float
+) -> RotationAxis:
     """The 2D axis as a 3D line on `plane`, signed to open the part whose centre is `part_m`.
 
     The 3D line is where the plane through the camera centre and the image line meets the part's
@@ -215,7 +238,9 @@ def lift_axis(segment_px: np.ndarray, plane: Plane, intrinsics: Intrinsics, part
     view_cos = abs(float(direction @ point)) / float(np.linalg.norm(point))
     if view_cos > math.cos(min_view_angle_rad):
         angle = math.degrees(math.acos(min(1.0, view_cos)))
-        raise ValueError(f"the axis is nearly parallel to the view direction ({angle:.1f} deg): its 3D direction is not determined")
+        raise ValueError(
+            f"the axis is nearly parallel to the view direction ({angle:.1f} deg): its 3D direction is not determined"
+        )
     swing = np.cross(direction, part_m - point)
     if np.linalg.norm(swing) < 1e-6:
         raise ValueError("the part lies on its rotation axis: no side to open to")
@@ -224,7 +249,9 @@ def lift_axis(segment_px: np.ndarray, plane: Plane, intrinsics: Intrinsics, part
     return RotationAxis(point, direction)
 
 
-def _check_inputs(mask: np.ndarray, depth_m: np.ndarray, intrinsics: Intrinsics, articulation: str) -> tuple[np.ndarray, np.ndarray]:
+def _check_inputs(
+    mask: np.ndarray, depth_m: np.ndarray, intrinsics: Intrinsics, articulation: str
+) -> tuple[np.ndarray, np.ndarray]:
     mask, depth_m = np.asarray(mask), np.asarray(depth_m)
     if articulation not in ARTICULATION:
         raise ValueError(f"lift: articulation must be one of {', '.join(ARTICULATION)}, got {articulation!r}")
@@ -240,7 +267,9 @@ def _check_inputs(mask: np.ndarray, depth_m: np.ndarray, intrinsics: Intrinsics,
     return mask, depth_m
 
 
-def _grasp_pixel(affordance: np.ndarray | None, mask: np.ndarray, flat: float) -> tuple[tuple[float, float] | None, str]:
+def _grasp_pixel(
+    affordance: np.ndarray | None, mask: np.ndarray, flat: float
+) -> tuple[tuple[float, float] | None, str]:
     """The affordance peak, or the mask centroid (snapped into the mask) when the map is flat or absent."""
     if affordance is not None:
         affordance = np.asarray(affordance, dtype=np.float32)
@@ -260,8 +289,15 @@ def _grasp_pixel(affordance: np.ndarray | None, mask: np.ndarray, flat: float) -
     return (cx, cy), GRASP_FROM_MASK_CENTROID
 
 
-def _grasp_point(pixel: tuple[float, float], plane: Plane | None, depth_m: np.ndarray, intrinsics: Intrinsics,
-                 pixels: np.ndarray, points: np.ndarray, min_view_angle_rad: float) -> np.ndarray | None:
+def _grasp_point(
+    pixel: tuple[float, float],
+    plane: Plane | None,
+    depth_m: np.ndarray,
+    intrinsics: Intrinsics,
+    pixels: np.ndarray,
+    points: np.ndarray,
+    min_view_angle_rad: float,
+) -> np.ndarray | None:
     """The grasp pixel's ray on the part's plane; else its local median depth; else the nearest part point."""
     ray = intrinsics.rays(np.array([pixel]))[0]
     if plane is not None:
@@ -280,7 +316,10 @@ def _local_depth(depth_m: np.ndarray, pixel: tuple[float, float]) -> float | Non
     """Median valid depth within DEPTH_WINDOW_PX of the pixel, or None."""
     height, width = depth_m.shape
     x, y = round(pixel[0]), round(pixel[1])
-    window = depth_m[max(0, y - DEPTH_WINDOW_PX): min(height, y + DEPTH_WINDOW_PX + 1), max(0, x - DEPTH_WINDOW_PX): min(width, x + DEPTH_WINDOW_PX + 1)]
+    window = depth_m[
+        max(0, y - DEPTH_WINDOW_PX) : min(height, y + DEPTH_WINDOW_PX + 1),
+        max(0, x - DEPTH_WINDOW_PX) : min(width, x + DEPTH_WINDOW_PX + 1),
+    ]
     values = window[np.isfinite(window) & (window > 0)]
     return float(np.median(values)) if values.size else None
 
@@ -297,7 +336,8 @@ def _edge_on(plane: Plane, centre_m: np.ndarray, min_view_angle_rad: float) -> s
     sine = plane.distance_m / max(float(np.linalg.norm(centre_m)), 1e-9)
     if sine >= math.sin(min_view_angle_rad):
         return None
-    return f"the part's surface is seen edge-on ({math.degrees(math.asin(min(1.0, sine))):.1f} deg): its plane is not reliable"
+    angle = math.degrees(math.asin(min(1.0, sine)))
+    return f"the part's surface is seen edge-on ({angle:.1f} deg): its plane is not reliable"
 
 
 def _on_plane(point_m: np.ndarray, plane: Plane) -> np.ndarray:

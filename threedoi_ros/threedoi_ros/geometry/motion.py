@@ -46,14 +46,26 @@ class MotionProposal:
         return "rad" if self.kind == "rotation" else "m"
 
 
-def rotation_motion(axis: RotationAxis, part_points_m: np.ndarray, grasp_m: np.ndarray, steps: int = DEFAULT_STEPS, max_angle_rad: float = MAX_ROTATION_RAD) -> MotionProposal:
+def rotation_motion(
+    axis: RotationAxis,
+    part_points_m: np.ndarray,
+    grasp_m: np.ndarray,
+    steps: int = DEFAULT_STEPS,
+    max_angle_rad: float = MAX_ROTATION_RAD,
+) -> MotionProposal:
     """Open by rotating about `axis` from 0 to `max_angle_rad` in `steps` poses."""
     angles = _amounts(steps, max_angle_rad)
     transforms = np.stack([_rotation_about(axis, angle) for angle in angles])
     return _proposal("rotation", angles, transforms, part_points_m, grasp_m)
 
 
-def translation_motion(direction: np.ndarray, part_points_m: np.ndarray, grasp_m: np.ndarray, steps: int = DEFAULT_STEPS, max_distance_m: float = MAX_TRANSLATION_M) -> MotionProposal:
+def translation_motion(
+    direction: np.ndarray,
+    part_points_m: np.ndarray,
+    grasp_m: np.ndarray,
+    steps: int = DEFAULT_STEPS,
+    max_distance_m: float = MAX_TRANSLATION_M,
+) -> MotionProposal:
     """Open by sliding along the unit `direction` from 0 to `max_distance_m` in `steps` poses."""
     distances = _amounts(steps, max_distance_m)
     transforms = np.tile(np.eye(4), (len(distances), 1, 1))
@@ -78,7 +90,9 @@ def _rotation_about(axis: RotationAxis, angle_rad: float) -> np.ndarray:
     return transform
 
 
-def _proposal(kind: str, amounts: np.ndarray, transforms: np.ndarray, part_points_m: np.ndarray, grasp_m: np.ndarray) -> MotionProposal:
+def _proposal(
+    kind: str, amounts: np.ndarray, transforms: np.ndarray, part_points_m: np.ndarray, grasp_m: np.ndarray
+) -> MotionProposal:
     points = np.asarray(part_points_m, dtype=np.float64).reshape(-1, 3)
     moved = points @ transforms[:, :3, :3].transpose(0, 2, 1) + transforms[:, None, :3, 3]
     grasp_path = transforms[:, :3, :3] @ np.asarray(grasp_m, dtype=np.float64) + transforms[:, :3, 3]

@@ -50,7 +50,9 @@ class Plane:
         return unit * t if t > 0 else None
 
 
-def fit_plane(points_m: np.ndarray, threshold_m: float | None = None, iterations: int = RANSAC_ITERATIONS, seed: int = 0) -> Plane:
+def fit_plane(
+    points_m: np.ndarray, threshold_m: float | None = None, iterations: int = RANSAC_ITERATIONS, seed: int = 0
+) -> Plane:
     """Robust plane through (N, 3) points; deterministic for a given `seed`.
 
     `threshold_m` is the RANSAC inlier band (default: 2 % of the median depth, at least 5 mm).
@@ -83,7 +85,9 @@ def fit_plane(points_m: np.ndarray, threshold_m: float | None = None, iterations
     return Plane(normal, float(offset), int(inliers.sum()), len(points), rms)
 
 
-def _ransac(points: np.ndarray, threshold_m: float, iterations: int, rng: np.random.Generator) -> tuple[np.ndarray, float]:
+def _ransac(
+    points: np.ndarray, threshold_m: float, iterations: int, rng: np.random.Generator
+) -> tuple[np.ndarray, float]:
     """The three-point plane with the most points within `threshold_m`, all hypotheses at once."""
     triples = points[rng.integers(0, len(points), size=(iterations, 3))]
     normals = np.cross(triples[:, 1] - triples[:, 0], triples[:, 2] - triples[:, 0])

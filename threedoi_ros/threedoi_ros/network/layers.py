@@ -37,7 +37,11 @@ def _onednn_bf16_linear() -> bool:
     """oneDNN's fused linear exists in this torch build and runs bf16 natively on this CPU
     (elsewhere torch's own linear is the safe choice)."""
     ops = torch.ops.mkldnn
-    if not (torch.backends.mkldnn.is_available() and hasattr(ops, "_linear_pointwise") and hasattr(ops, "_is_mkldnn_bf16_supported")):
+    if not (
+        torch.backends.mkldnn.is_available()
+        and hasattr(ops, "_linear_pointwise")
+        and hasattr(ops, "_is_mkldnn_bf16_supported")
+    ):
         return False
     return bool(ops._is_mkldnn_bf16_supported())
 
@@ -45,17 +49,22 @@ def _onednn_bf16_linear() -> bool:
 _HAS_ONEDNN_LINEAR = _onednn_bf16_linear()
 
 
-def linear(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None, act: nn.Module | None = None, residual: torch.Tensor | None = None, fuse_float32: bool = False) -> torch.Tensor:
+def linear(
+    x: torch.Tensor,
+    weight: torch.Tensor,
+    bias: torch.Tensor | None,
+    act: nn.Module | None = None,
+    residual: torch.Tensor | None = None,
+    fuse_float32: bool = False,
+) -> torch.Tensor:
     """act(x W^T + b), plus `residual` when given, in the weight's dtype, for a (out, in) weight
     as nn.Linear stores it.
 
     On the CPU in bf16 this is one oneDNN call with the bias and the activation (or the residual
-    sum) in its epilogue: torch's linear first copies the bias into every output row, and the
-    activation and the sum are each another pass over the output (together about 0.1 s of a
-    1.5 s ViT-B encoding; the residual sums alone 5 to 10 ms). `fuse_float32` takes the same call
-    in float32: for the decoders' upscaling it gives torch's bits, faster (12544 x 64 by 64 x 128
-    with GELU: 1.8 -> 1.4 ms); for the encoder's products it is slower (4096 x 768 by 768 x 3072:
-    93 -> 102 ms), hence a choice per call.
+    sum) in its epilogue, where torch's linear first copies the bias into every output row and
+    makes another pass over the output for each of the activation and the sum. `fuse_float32`
+    takes the same call in float32: for the decoders' small upscaling products it gives torch's
+    bits, faster; for the encoder's large products it is slower, hence a choice per call.
     """
     x = x.to(weight.dtype)
     fusable = x.dtype == torch.bfloat16 or (fuse_float32 and x.dtype == torch.float32)
@@ -81,7 +90,9 @@ class MLPBlock(nn.Module):
 
     def forward(self, x: torch.Tensor, residual: torch.Tensor | None = None) -> torch.Tensor:
         """The MLP's output, plus `residual` when given (summed in the last product's epilogue)."""
-        return linear(linear(x, self.lin1.weight, self.lin1.bias, self.act), self.lin2.weight, self.lin2.bias, residual=residual)
+        return linear(
+            linear(x, self.lin1.weight, self.lin1.bias, self.act), self.lin2.weight, self.lin2.bias, residual=residual
+        )
 
 
 class MLP(nn.Module):

@@ -55,7 +55,17 @@ class MaskDecoder(nn.Module):
         for name, classes in PROPERTY_HEADS.items() if properties else ():
             self.add_module(name, MLP(transformer_dim, transformer_dim, classes, 3))
 
-    def image_tokens(self, image_embedding: torch.Tensor, image_pe: torch.Tensor, dense_prompt: torch.Tensor | None = None) -> ImageTokens:
+    def use_low_precision_masks(self, dtype: torch.dtype) -> None:
+        """The fast path for the mask decoder: the upscaling to the mask and the mask's hypernetwork
+        in `dtype`, the cross-attentions reading rounded inputs; the transformer's tokens, which
+        the class and axis heads read, stay float32."""
+        self.output_upscaling.to(dtype)
+        self.output_hypernetworks_mlps[0].to(dtype)
+        self.transformer.reduce_cross_attention_precision()
+
+    def image_tokens(
+        self, image_embedding: torch.Tensor, image_pe: torch.Tensor, dense_prompt: torch.Tensor | None = None
+    ) -> ImageTokens:
         """image_embedding (1, C, h, w), image_pe (1, C, h, w), dense (1, C, h, w), none for the
         depth decoder, which has no dense prompt -> what every prompt on this image shares, in the
         dtype of the decoder's weights (float32, or bf16/fp16 on the fast path). Computed once
@@ -79,7 +89,9 @@ class MaskDecoder(nn.Module):
         hs, keys = self.transformer(image, tokens, read=slice(1, 2))  # mask token 0: the single-mask output
         mask_token_out = hs[:, 0, :]
 
-        hyper = self.output_hypernetworks_mlps[0](mask_token_out.to(self.output_hypernetworks_mlps[0].layers[0].weight.dtype))
+        hyper = self.output_hypernetworks_mlps[0](
+            mask_token_out.to(self.output_hypernetworks_mlps[0].layers[0].weight.dtype)
+        )
         token_rows = h if rows is None else min(h, -(-rows // 4))  # each token row upscales to 4 rows
         logits = self.mask_logits(keys.reshape(n, h, w, c)[:, :token_rows], hyper).float()
         properties = {name: getattr(self, name)(mask_token_out) for name in self.property_names}
@@ -92,12 +104,9 @@ class MaskDecoder(nn.Module):
         The transposed convolutions have kernel = stride = 2, so each output pixel comes from one
         input pixel: each is one matrix product and the channel LayerNorm is a LayerNorm over the
         last axis. One prompt at a time: its intermediates stay in cache, and only the one-channel
-        logits are shuffled into place. (Measured on 5 queries: chunks of 512 tokens cost 6 ms
-        more in fp32 and 12 ms more in bf16 in extra calls; all prompts in one go, 6 ms more in
-        fp32.) Same arithmetic as the Sequential, without its slow transposed-convolution kernel;
-        the biases and the second GELU run in the products' epilogue (`linear`; bf16: 102 -> 99 ms
-        for 5 queries; float32, `fuse_float32`: the same bits as torch's linear on this machine,
-        and the bias copy and the GELU pass saved).
+        logits are shuffled into place. Same arithmetic as the Sequential, without its slow
+        transposed-convolution kernel; the biases and the second GELU run in the products'
+        epilogue (`linear`; in float32 with `fuse_float32`, the same bits as torch's linear).
         """
         up1, norm, act1, up2, act2 = self.output_upscaling
         w1, b1 = _deconv_matrix(up1)

@@ -54,6 +54,20 @@ class ThreeDOINet(nn.Module):
         self.depth_decoder = MaskDecoder(DECODER_DIM)
         self.depth_query = nn.Embedding(2, DECODER_DIM)
 
+    def use_fast_path(self, dtype: torch.dtype) -> None:
+        """Switch the network to the fast path in `dtype` (bf16 or fp16), once, before inference.
+
+        The encoder's matrix products (and in bf16 its residual stream), the whole affordance
+        decoder and the mask decoder's upscaling to the mask run in `dtype`. The mask decoder's
+        transformer stays float32 (the class and axis heads read its tokens), its cross-attentions
+        reading rounded inputs; the depth decoder stays exact. docs/design/fast-path.md.
+        """
+        if dtype not in (torch.bfloat16, torch.float16):
+            raise ValueError(f"the fast path runs in bf16 or fp16, not {dtype}")
+        self.image_encoder.use_compute_dtype(dtype)
+        self.affordance_decoder.to(dtype)
+        self.mask_decoder.use_low_precision_masks(dtype)
+
     def encode(self, image: torch.Tensor, content_rows: int | None = None) -> ImageContext:
         """(1, 3, 1024, 1024) normalised, padded image -> its embedding, grid positions and the
         query decoders' image side. `content_rows`: see `ImageEncoderViT.forward`."""

@@ -37,9 +37,7 @@ def _times_transposed(a: torch.Tensor, b: torch.Tensor, add: torch.Tensor | None
 
     Where b is one batch (image tokens shared by every prompt, or a single prompt), all of a's
     rows go through one plain matrix product: the batched product would copy the broadcast b once
-    per prompt (7 ms of 5 queries in bf16), and for a batch of one in bf16-input mode it first
-    copies the transposed operand (2.8 against 0.2 ms for 56 x 256 by 4096 x 256; in float32 0.7
-    against 0.5 ms)."""
+    per prompt, and for a batch of one in bf16-input mode it first copies the transposed operand."""
     if b.shape[0] == 1:
         rows = a.reshape(-1, a.shape[-1])
         product = rows @ b[0].T if add is None else torch.addmm(add.reshape(-1, add.shape[-1]), rows, b[0].T)
@@ -111,7 +109,9 @@ class Attention(nn.Module):
         return self.out_proj(out.transpose(1, 2).reshape(batch, n, heads * dim))
 
     @_in_chosen_precision
-    def tokens_to_image(self, tokens: torch.Tensor, image_k: torch.Tensor, image_v: torch.Tensor, positions: torch.Tensor | None = None) -> torch.Tensor:
+    def tokens_to_image(
+        self, tokens: torch.Tensor, image_k: torch.Tensor, image_v: torch.Tensor, positions: torch.Tensor | None = None
+    ) -> torch.Tensor:
         """`forward(tokens, image_k + positions, image_v)` for a few tokens (N, T, C) over many
         image tokens (N, L, C) and their positions (1, L, C), without projecting the L image tokens.
 
@@ -120,13 +120,16 @@ class Attention(nn.Module):
         W_v (weighted sum of x) + b_v since the weights sum to one. Costs T * heads dot products
         per image token instead of two projections of every image token. The positions' share,
         the same image for every prompt, is one product for all N prompts' rows, which for a few
-        rows costs less than adding the positions to every prompt's image tokens (the final
-        attention, 5 queries: 1.9 -> 1.0 ms with bf16 inputs, 2.4 -> 2.0 ms in float32).
+        rows costs less than adding the positions to every prompt's image tokens.
         """
         n, t, _ = tokens.shape
         q = self._heads(self.q_proj(tokens))  # (N, heads, T, d)
         q_in = torch.einsum("nhtd,hdc->nhtc", q / math.sqrt(q.shape[-1]), self._head_weights(self.k_proj)).flatten(1, 2)
-        at_positions = None if positions is None else (q_in.reshape(-1, q_in.shape[-1]) @ positions[0].T).view(n, -1, positions.shape[1])
+        at_positions = (
+            None
+            if positions is None
+            else (q_in.reshape(-1, q_in.shape[-1]) @ positions[0].T).view(n, -1, positions.shape[1])
+        )
         attn = _times_transposed(q_in, image_k, at_positions).softmax(dim=-1)  # (N, heads*T, L)
         mixed = (attn @ image_v).view(n, self.num_heads, t, -1)  # (N, heads, T, C)
         out = torch.einsum("nhtc,hdc->nhtd", mixed, self._head_weights(self.v_proj))
@@ -134,7 +137,14 @@ class Attention(nn.Module):
         return self.out_proj(out.transpose(1, 2).reshape(n, t, -1))
 
     @_in_chosen_precision
-    def image_to_tokens(self, image_q: torch.Tensor, tokens_k: torch.Tensor, tokens_v: torch.Tensor, residual: torch.Tensor, overwrite_residual: bool = False) -> torch.Tensor:
+    def image_to_tokens(
+        self,
+        image_q: torch.Tensor,
+        tokens_k: torch.Tensor,
+        tokens_v: torch.Tensor,
+        residual: torch.Tensor,
+        overwrite_residual: bool = False,
+    ) -> torch.Tensor:
         """`residual + forward(image_q, tokens_k, tokens_v)` for many image tokens (N or 1, L, C)
         over a few tokens (N, T, C), without projecting the L image tokens in or out (every prompt
         gets its own output, so projecting it would cost L per prompt even for shared image tokens).
@@ -158,7 +168,9 @@ class Attention(nn.Module):
         # softmax over the T tokens along dim -2: a last axis of length T would be far slower
         attn = logits.view(n, self.num_heads, t, length).softmax(dim=-2).view(n, -1, length)  # (N, heads*T, L)
         w_out = self.out_proj.weight.view(self.out_proj.weight.shape[0], self.num_heads, -1)  # (C, heads, d)
-        v_out = torch.einsum("nhtd,chd->nhtc", v, w_out).flatten(1, 2) + self.out_proj.bias / self.num_heads  # (N, heads*T, C)
+        v_out = (
+            torch.einsum("nhtd,chd->nhtc", v, w_out).flatten(1, 2) + self.out_proj.bias / self.num_heads
+        )  # (N, heads*T, C)
         if overwrite_residual:
             return residual.baddbmm_(attn.transpose(1, 2), v_out)
         return torch.baddbmm(residual, attn.transpose(1, 2), v_out)
@@ -179,7 +191,9 @@ class ImageTokens:
 class TwoWayAttentionBlock(nn.Module):
     """Token self-attention, token->image, MLP on tokens, image->token; post-norm after each."""
 
-    def __init__(self, embedding_dim: int, num_heads: int, mlp_dim: int, downsample_rate: int, skip_first_layer_pe: bool) -> None:
+    def __init__(
+        self, embedding_dim: int, num_heads: int, mlp_dim: int, downsample_rate: int, skip_first_layer_pe: bool
+    ) -> None:
         super().__init__()
         self.self_attn = Attention(embedding_dim, num_heads)
         self.norm1 = nn.LayerNorm(embedding_dim)
@@ -212,19 +226,34 @@ class TwoWayAttentionBlock(nn.Module):
         queries = self.norm1(queries)
 
         to_image, tokens = self.cross_attn_token_to_image, queries + query_pe
-        mixed = to_image.attend(tokens, *projected) if projected is not None else to_image.tokens_to_image(tokens, keys_with_pe, keys)
+        mixed = (
+            to_image.attend(tokens, *projected)
+            if projected is not None
+            else to_image.tokens_to_image(tokens, keys_with_pe, keys)
+        )
         queries = self.norm2(queries + mixed)
         queries = self.norm3(queries + self.mlp(queries))
 
         q = queries + query_pe
-        keys = self.norm4(self.cross_attn_image_to_token.image_to_tokens(keys_with_pe, q, queries, residual=keys, overwrite_residual=keys_owned))
+        keys = self.norm4(
+            self.cross_attn_image_to_token.image_to_tokens(
+                keys_with_pe, q, queries, residual=keys, overwrite_residual=keys_owned
+            )
+        )
         return queries, keys
 
 
 class TwoWayTransformer(nn.Module):
     """Depth-2 two-way transformer with a final token->image attention."""
 
-    def __init__(self, depth: int = 2, embedding_dim: int = 256, num_heads: int = 8, mlp_dim: int = 2048, downsample_rate: int = 2) -> None:
+    def __init__(
+        self,
+        depth: int = 2,
+        embedding_dim: int = 256,
+        num_heads: int = 8,
+        mlp_dim: int = 2048,
+        downsample_rate: int = 2,
+    ) -> None:
         super().__init__()
         self.layers = nn.ModuleList(
             TwoWayAttentionBlock(embedding_dim, num_heads, mlp_dim, downsample_rate, skip_first_layer_pe=(i == 0))
@@ -236,9 +265,7 @@ class TwoWayTransformer(nn.Module):
     def reduce_cross_attention_precision(self) -> None:
         """The fast path for a float32 transformer: the cross-attentions, whose products over the
         4096 image tokens are most of its work, read bf16 (tf32 on CUDA) rounded inputs; the
-        tokens' self-attention and MLP stay exact. (`threedoi bench`, 5 queries: 107-110 -> 95 ms;
-        against the exact path, mask IoU min 0.982 -> 0.974, axis EA 0.956 -> 0.955. The whole
-        mask decoder in this mode, heads included: EA 0.951.)"""
+        tokens' self-attention and MLP stay exact."""
         for layer in self.layers:
             layer.cross_attn_token_to_image.reduced_precision = True
             layer.cross_attn_image_to_token.reduced_precision = True
@@ -247,8 +274,7 @@ class TwoWayTransformer(nn.Module):
     def image_tokens(self, image_embedding: torch.Tensor, image_pe: torch.Tensor) -> ImageTokens:
         """One image (1, C, h, w) and its positions (1, C, h, w) -> the first layer's image side.
 
-        Per image, not per prompt: for the two query decoders, 5 ms (float32) or 2.5 ms (bf16) of
-        every `predict` otherwise."""
+        Per image, not per prompt, so that `predict` does not redo it for every click."""
         if image_embedding.shape[0] != 1:
             raise ValueError(f"image_embedding: one image (batch 1), got batch {image_embedding.shape[0]}")
         # token-major and contiguous: every later op on the 4096 image tokens streams through memory
@@ -258,24 +284,40 @@ class TwoWayTransformer(nn.Module):
         projected_k, projected_v = self.layers[0].cross_attn_token_to_image.project(keys_with_positions, keys)
         # k as the transpose of a contiguous (heads, d, h*w) and v contiguous: the products q k^T
         # and attn v read them in place, where each would otherwise copy its operand on every
-        # `predict` (5 queries: 1.1 and 0.5 ms)
+        # `predict`
         projected_k = projected_k.transpose(-2, -1).contiguous().transpose(-2, -1)
-        return ImageTokens(keys, positions, keys_with_positions, (projected_k, projected_v.contiguous()), (image_embedding.shape[2], image_embedding.shape[3]))
+        return ImageTokens(
+            keys,
+            positions,
+            keys_with_positions,
+            (projected_k, projected_v.contiguous()),
+            (image_embedding.shape[2], image_embedding.shape[3]),
+        )
 
-    def forward(self, image: ImageTokens, point_embedding: torch.Tensor, read: slice = slice(None)) -> tuple[torch.Tensor, torch.Tensor]:
+    def forward(
+        self, image: ImageTokens, point_embedding: torch.Tensor, read: slice = slice(None)
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         """One image's tokens and the prompts' tokens (B, T, C) -> tokens (B, T', C), image tokens
         (B, h*w, C). The image is shared by all B prompts until the first layer makes its tokens
         prompt-specific.
 
         `read`: the tokens the caller reads (T' of them). Only the final attention depends on the
         choice: each token's row of it is independent of the others', so it runs for those alone
-        (the decoders read one of 7 tokens: 5 queries take 8 ms less in float32, 2.6 ms less on
-        the fast path)."""
-        queries, keys, keys_with_pe, projected = point_embedding, image.keys, image.keys_with_positions, image.first_projected
-        for i, layer in enumerate(self.layers):  # after the first layer the image tokens are the previous layer's output
+        (the decoders read one of 7 tokens)."""
+        queries, keys, keys_with_pe, projected = (
+            point_embedding,
+            image.keys,
+            image.keys_with_positions,
+            image.first_projected,
+        )
+        for i, layer in enumerate(
+            self.layers
+        ):  # after the first layer the image tokens are the previous layer's output
             if i > 0:
                 keys_with_pe, projected = keys + image.positions, None
             queries, keys = layer(queries, keys, keys_with_pe, point_embedding, keys_owned=i > 0, projected=projected)
         queries = queries[:, read]
-        attn_out = self.final_attn_token_to_image.tokens_to_image(queries + point_embedding[:, read], keys, keys, image.positions)
+        attn_out = self.final_attn_token_to_image.tokens_to_image(
+            queries + point_embedding[:, read], keys, keys, image.positions
+        )
         return self.norm_final_attn(queries + attn_out), keys

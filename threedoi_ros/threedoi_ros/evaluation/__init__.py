@@ -1,0 +1,1 @@
+"""Scoring predictions with the paper's metrics and writing the reports."""

@@ -1,0 +1,83 @@
+"""From the decoders' 256x256 maps to the model frame, and from the model frame to the user's image."""
+
+from __future__ import annotations
+
+import functools
+
+import numpy as np
+import torch
+from torch.nn import functional as F
+
+from ..network.config import LOW_RES, LOW_RES_ROWS_USED, MODEL_HEIGHT, MODEL_WIDTH
+
+
+@functools.lru_cache(maxsize=8)
+def _frame_operators(size: tuple[int, int], device: str) -> tuple[torch.Tensor, torch.Tensor]:
+    """Row (size[0], 193) and column (size[1], 256) matrices of the authors' resampling chain.
+
+    Bilinear resampling is separable and linear, so "up to 1024x1024, keep the top 768 rows,
+    resize to `size`" is rows @ map @ cols.T. The matrices are that chain applied to the identity,
+    built in float64 once per size; the row matrix keeps only the low-res rows the frame reads
+    (its other columns are zero).
+    """
+    eye = torch.eye(LOW_RES, dtype=torch.float64)[None, None]
+    rows = F.interpolate(eye, size=(MODEL_WIDTH, LOW_RES), mode="bilinear", align_corners=False)[..., :MODEL_HEIGHT, :]
+    rows = F.interpolate(rows, size=(size[0], LOW_RES), mode="bilinear", align_corners=False)[
+        0, 0, :, :LOW_RES_ROWS_USED
+    ]
+    cols = F.interpolate(eye, size=(LOW_RES, MODEL_WIDTH), mode="bilinear", align_corners=False)
+    cols = F.interpolate(cols, size=(LOW_RES, size[1]), mode="bilinear", align_corners=False)[0, 0].T
+    return rows.float().to(device), cols.float().to(device)
+
+
+def low_res_to_model_frame(maps: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
+    """(N, R, 256) maps over the padded square -> (N, *size) over the 768x1024 model frame, for
+    the top R >= 193 of the 256 rows (the frame reads no others).
+
+    What the authors do (bilinear up to 1024x1024, keep the top 768 rows, i.e. the unpadded image,
+    bilinear to `size`) in one step, without the 1024x1024 intermediate. At the model frame's own
+    size the last resize is the identity, and the chain is a 4x upsampling of just the low-res rows
+    that the kept rows read (a tenth of the arithmetic of the two matrices).
+    """
+    if maps.shape[-2] < LOW_RES_ROWS_USED:
+        raise ValueError(f"maps: the model frame reads the top {LOW_RES_ROWS_USED} rows, got {maps.shape[-2]}")
+    maps = maps[:, :LOW_RES_ROWS_USED].float()
+    if tuple(size) == (MODEL_HEIGHT, MODEL_WIDTH):
+        scale = MODEL_WIDTH // LOW_RES
+        up = F.interpolate(
+            maps[None], size=(LOW_RES_ROWS_USED * scale, MODEL_WIDTH), mode="bilinear", align_corners=False
+        )
+        return up[0, :, :MODEL_HEIGHT]
+    rows, cols = _frame_operators(tuple(size), str(maps.device))
+    return rows @ maps @ cols.T
+
+
+def resize_maps(maps: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """(N, h, w) float maps -> (N, *size) with the same bilinear (half-pixel) rule; identity if equal.
+
+    The maps are resized as the channels of one image: the same arithmetic per pixel, and faster
+    than N one-channel images. A strided float32 array (the model frame is a crop) is read in
+    place rather than copied first."""
+    if maps.shape[-2:] == tuple(size):
+        return maps
+    maps = np.asarray(maps, dtype=np.float32)
+    if min(maps.strides) < 0:  # torch cannot view reversed axes
+        maps = np.ascontiguousarray(maps)
+    t = torch.from_numpy(maps)[None]
+    return F.interpolate(t, size=tuple(size), mode="bilinear", align_corners=False)[0].numpy()
+
+
+def box_from_mask(mask: np.ndarray) -> np.ndarray:
+    """Tight box (x_min, y_min, x_max, y_max) of a model-frame mask, normalised by (1024, 768).
+
+    Max is inclusive (pixel indices). An empty mask gives the full-image box, as the authors'
+    evaluation does.
+    """
+    height, width = mask.shape
+    cols = np.flatnonzero(mask.any(axis=0))
+    rows = np.flatnonzero(mask.any(axis=1))
+    if cols.size == 0:
+        x0, y0, x1, y1 = 0, 0, width - 1, height - 1
+    else:
+        x0, x1, y0, y1 = cols[0], cols[-1], rows[0], rows[-1]
+    return np.array([x0 / width, y0 / height, x1 / width, y1 / height], dtype=np.float32)

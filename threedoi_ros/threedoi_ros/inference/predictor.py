@@ -1,0 +1,215 @@
+"""The Python API: encode an image once, then answer any number of query points on it."""
+
+from __future__ import annotations
+
+import os
+import time
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from ..checkpoint import CheckpointError, load_network, synthetic_state_dict
+from ..heads import (
+    ACTION,
+    ARTICULATION,
+    MOVABLE,
+    RIGID,
+    Classification,
+    box_centers,
+    cell_to_pixel,
+    decode_axis_head,
+    peak_cell,
+)
+from ..io.files import sha256_file
+from ..network.config import AFFORDANCE_HEIGHT, AFFORDANCE_WIDTH, CONFIGS, MODEL_HEIGHT, MODEL_WIDTH
+from ..network.model import ImageContext, ThreeDOINet
+from .postprocess import box_from_mask, low_res_to_model_frame, resize_maps
+from .preprocess import image_to_input, points_to_model, validate_image, validate_points
+from .results import AxisPrediction, QueryResult
+from .runtime import Runtime, configure
+
+SYNTHETIC_PREFIX = "synthetic:"
+
+
+@dataclass(frozen=True)
+class StageTimes:
+    """Wall seconds of the last `set_image` (encode: encoder + depth) and `predict` (decode: the
+    decoders and the maps into the model frame; postprocess: boxes, axes, input resolution)."""
+
+    encode: float = 0.0
+    decode: float = 0.0
+    postprocess: float = 0.0
+    queries: int = 0
+
+
+class Predictor:
+    """3DOI inference on one image at a time.
+
+    `set_image` runs the image encoder and the depth decoder; `predict` runs only the prompt
+    encoder and the mask/affordance decoders, so many clicks on one image cost one encoding.
+    """
+
+    def __init__(self, net: ThreeDOINet, runtime: Runtime, checkpoint_sha256: str | None = None) -> None:
+        self.runtime = runtime
+        self.net = net.to(self.device).eval().requires_grad_(False)
+        if self.runtime.dtype != torch.float32:
+            self.net.use_fast_path(self.runtime.dtype)
+        self.checkpoint_sha256 = checkpoint_sha256
+        self._context: ImageContext | None = None
+        self._depth: np.ndarray | None = None
+        self._image_size: tuple[int, int] | None = None
+        self.timings = StageTimes()
+
+    @classmethod
+    def from_checkpoint(
+        cls,
+        path: str | os.PathLike,
+        device: str = "cpu",
+        precision: str = "auto",
+        config: str | None = None,
+        threads: int | None = None,
+    ) -> Predictor:
+        """Load the authors' checkpoint (or a bare state dict, or .safetensors) strictly.
+
+        precision: "auto" (default) runs the fast path where the hardware has it (bf16 on AMX or
+        CUDA), else fp32; "fp32" is the exact path. Raises CheckpointError (a ValueError) with a
+        one-line reason for any unusable file.
+        """
+        if config is not None and config not in CONFIGS:
+            raise ValueError(f"config: expected one of {', '.join(CONFIGS)}, got {config!r}")
+        runtime = configure(device, precision, threads)  # checks the options before the slow load
+        net = load_network(path, CONFIGS[config] if config else None)
+        return cls(net, runtime, checkpoint_sha256=sha256_file(Path(path)))
+
+    @classmethod
+    def open(cls, spec: str, device: str = "cpu", precision: str = "auto", threads: int | None = None) -> Predictor:
+        """A checkpoint path, or `synthetic:<vit_b|tiny>[:seed]` to ask for synthetic test weights
+        by name (for tests and demos; the answers are meaningless). Nothing else falls back to them."""
+        if not spec.startswith(SYNTHETIC_PREFIX):
+            return cls.from_checkpoint(Path(spec).expanduser(), device=device, precision=precision, threads=threads)
+        name, _, seed = spec[len(SYNTHETIC_PREFIX) :].partition(":")
+        if name not in CONFIGS or (seed and not seed.isdigit()):
+            raise ValueError(f"checkpoint: {spec!r} is not synthetic:<{'|'.join(CONFIGS)}>[:seed]")
+        runtime = configure(device, precision, threads)
+        net = ThreeDOINet(CONFIGS[name])
+        net.load_state_dict(synthetic_state_dict(CONFIGS[name], int(seed or 0)))
+        return cls(net, runtime, checkpoint_sha256=None)
+
+    @property
+    def device(self) -> torch.device:
+        return self.runtime.device
+
+    @property
+    def precision(self) -> str:
+        """The arithmetic that runs: "fp32" (exact) or "bf16"/"fp16" (fast)."""
+        return self.runtime.precision
+
+    def describe(self) -> str:
+        """What runs, for logs: device, precision, exact or fast path, threads."""
+        return self.runtime.describe()
+
+    @property
+    def image_size(self) -> tuple[int, int]:
+        """(height, width) of the current image."""
+        if self._image_size is None:
+            raise RuntimeError("no image: call set_image first")
+        return self._image_size
+
+    @property
+    def depth(self) -> np.ndarray:
+        """(768, 1024) float32 raw relative depth of the current image in the model frame (unclamped)."""
+        if self._depth is None:
+            raise RuntimeError("no image: call set_image first")
+        return self._depth
+
+    def depth_at_input_resolution(self) -> np.ndarray:
+        """(H, W) float32 raw relative depth resized (bilinear) to the current image."""
+        return resize_maps(self.depth[None], self.image_size)[0]
+
+    @torch.inference_mode()
+    def set_image(self, rgb: np.ndarray) -> None:
+        """Encode an HxWx3 uint8 RGB image of any size and compute its depth."""
+        rgb = validate_image(rgb)
+        start = time.perf_counter()
+        context = self.net.encode(image_to_input(rgb, self.device), content_rows=MODEL_HEIGHT)
+        depth = low_res_to_model_frame(self.net.decode_depth(context), (MODEL_HEIGHT, MODEL_WIDTH))
+        self._context = context
+        self._depth = depth[0].float().cpu().numpy()
+        self._image_size = (rgb.shape[0], rgb.shape[1])
+        self.timings = replace(self.timings, encode=time.perf_counter() - start)
+
+    @torch.inference_mode()
+    def predict(self, points: object) -> list[QueryResult]:
+        """Answer query points (N, 2) given in pixels (x, y) of the current image, in order."""
+        if self._context is None:
+            raise RuntimeError("no image: call set_image first")
+        size = self.image_size
+        pts = validate_points(points, size)
+        model_pts = points_to_model(pts, size)
+        start = time.perf_counter()
+        out = self.net.decode_queries(self._context, torch.from_numpy(model_pts).to(self.device, torch.float32))
+        model_logits = low_res_to_model_frame(out.mask_logits, (MODEL_HEIGHT, MODEL_WIDTH)).float().cpu().numpy()
+        affordance = low_res_to_model_frame(out.affordance_logits, (AFFORDANCE_HEIGHT, AFFORDANCE_WIDTH))
+        affordance = torch.sigmoid(affordance).float().cpu().numpy()
+        heads = {
+            name: getattr(out, name).float().cpu().numpy()
+            for name in ("movable", "rigid", "articulation", "action", "axis")
+        }
+        decoded = time.perf_counter()
+        results = self._results(pts, model_pts, model_logits, affordance, heads)
+        self.timings = replace(
+            self.timings, decode=decoded - start, postprocess=time.perf_counter() - decoded, queries=len(pts)
+        )
+        return results
+
+    def _results(
+        self,
+        pts: np.ndarray,
+        model_pts: np.ndarray,
+        model_logits: np.ndarray,
+        affordance: np.ndarray,
+        heads: dict[str, np.ndarray],
+    ) -> list[QueryResult]:
+        """Model-frame maps and head outputs -> one QueryResult per query, in the input's pixels."""
+        size = self.image_size
+        model_masks = model_logits > 0
+        boxes_norm = np.stack([box_from_mask(m) for m in model_masks])
+        segments_norm = decode_axis_head(heads["axis"], box_centers(boxes_norm))
+        input_logits = resize_maps(model_logits, size)
+        scale = np.array([size[1], size[0], size[1], size[0]], dtype=np.float64)
+        results = []
+        for i in range(len(pts)):
+            peak = cell_to_pixel(peak_cell(affordance[i]), (AFFORDANCE_HEIGHT, AFFORDANCE_WIDTH), size)
+            results.append(
+                QueryResult(
+                    point=(float(pts[i, 0]), float(pts[i, 1])),
+                    model_point=(int(model_pts[i, 0]), int(model_pts[i, 1])),
+                    movable=Classification(MOVABLE, heads["movable"][i]),
+                    rigid=Classification(RIGID, heads["rigid"][i]),
+                    articulation=Classification(ARTICULATION, heads["articulation"][i]),
+                    action=Classification(ACTION, heads["action"][i]),
+                    mask=input_logits[i] > 0,
+                    mask_logits=input_logits[i],
+                    model_mask=model_masks[i],
+                    box=(boxes_norm[i] * scale).astype(np.float32),
+                    box_normalized=boxes_norm[i],
+                    axis=AxisPrediction(
+                        params=heads["axis"][i],
+                        segment_normalized=segments_norm[i].astype(np.float32),
+                        segment=(segments_norm[i] * scale).astype(np.float32),
+                    ),
+                    affordance=affordance[i],
+                    affordance_peak=peak,
+                )
+            )
+        return results
+
+    def predict_image(self, rgb: np.ndarray, points: object) -> list[QueryResult]:
+        """`set_image` then `predict`."""
+        self.set_image(rgb)
+        return self.predict(points)
+
+
+__all__ = ["Predictor", "CheckpointError"]

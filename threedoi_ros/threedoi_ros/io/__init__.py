@@ -1,0 +1,1 @@
+"""Files: atomic writes, image and depth files, and predictions as plain data."""

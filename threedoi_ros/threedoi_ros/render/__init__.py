@@ -1,0 +1,1 @@
+"""Pictures of the answers: the annotated overlay and the opening animation."""
