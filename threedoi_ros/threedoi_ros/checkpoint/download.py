@@ -8,7 +8,7 @@ import sys
 import time
 import urllib.error
 import urllib.request
-from http.client import HTTPException
+from http.client import HTTPException, HTTPResponse
 from pathlib import Path
 from typing import TextIO
 
@@ -71,7 +71,7 @@ class _Progress:
         self.stream.flush()
 
 
-def _total_from(response, offset: int) -> int | None:
+def _total_from(response: HTTPResponse, offset: int) -> int | None:
     content_range = response.headers.get("Content-Range", "")
     match = re.match(r"bytes \d+-\d+/(\d+)", content_range)
     if match:

@@ -167,7 +167,9 @@ def fidelity(exact: Predictor, fast: Predictor, photos: Sequence[np.ndarray], po
 
 
 @register_flop_formula(torch.ops.aten._scaled_dot_product_flash_attention_for_cpu)
-def _cpu_attention_flops(query_shape, key_shape, value_shape, *args, out_shape=None, **kwargs) -> int:
+def _cpu_attention_flops(
+    query_shape: torch.Size, key_shape: torch.Size, value_shape: torch.Size, *args: object, **kwargs: object
+) -> int:
     """torch's counter knows the CUDA attention kernels only: q k^T and attn v for the CPU one."""
     batch, heads, length, dim = query_shape
     return 2 * batch * heads * length * key_shape[-2] * (dim + value_shape[-1])
