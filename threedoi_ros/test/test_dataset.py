@@ -330,7 +330,7 @@ def test_unloadable_annotation_files_are_errors(tmp_path):
     with pytest.raises(ValueError, match="holds a dict, expected a list"):
         load_split(tmp_path, "3doi_v1", "test")
     (tmp_path / "3doi_v1" / "data_test.pt").write_bytes(b"not a torch file")
-    with pytest.raises(ValueError, match="cannot load .* with weights_only=True"):
+    with pytest.raises(ValueError, match="data_test.pt: not a file written by torch.save"):
         load_split(tmp_path, "3doi_v1", "test")
     with pytest.raises(ValueError, match="split: expected one of train, val, test"):
         load_split(tmp_path, "3doi_v1", "dev")
@@ -342,8 +342,27 @@ class Payload:
 
 def test_annotation_files_with_arbitrary_objects_are_not_unpickled(tmp_path):
     _write_raw(tmp_path, [{"img_name": "a.jpg", "instances": [Payload()]}])
-    with pytest.raises(ValueError, match="weights_only=True"):
+    with pytest.raises(ValueError, match="data_test.pt: it needs arbitrary unpickling .* refused for safety"):
         load_split(tmp_path, "3doi_v1", "test")
+    _write_raw(tmp_path, [{"img_name": "a.jpg", "instances": [{"keypoint": np.array(["0.5", 0.5], dtype=object)}]}])
+    with pytest.raises(ValueError, match="refused for safety"):  # an object array is not data
+        load_split(tmp_path, "3doi_v1", "test")
+
+
+def test_annotation_files_written_with_numpy_numbers_load_as_plain_numbers(tmp_path):
+    """Scripts that build annotations with numpy leave np.float32 / np.int64 scalars and numeric
+    arrays in the lists: they are data, and parse as the same instance as plain floats."""
+    name = "AR_0Mi_dDnmF2Y_6_2610_15.jpg"
+    write_split(tmp_path, "3doi_v1", "test", [SplitImage({"img_name": name, "instances": [door()]}, PHOTOS / name)])
+    expected = load_split(tmp_path, "3doi_v1", "test").images[0].annotation
+    raw = door()
+    raw["keypoint"] = [np.float32(raw["keypoint"][0]), np.float64(raw["keypoint"][1])]
+    raw["bbox"] = np.array(raw["bbox"], dtype=np.float64)
+    raw["mask"] = np.array(raw["mask"], dtype=np.float64)
+    _write_raw(tmp_path, [{"img_name": name, "instances": [raw]}])
+    got = load_split(tmp_path, "3doi_v1", "test").images[0].annotation
+    assert got.instances[0].keypoint == pytest.approx(expected.instances[0].keypoint)
+    assert got.instances[0].box == expected.instances[0].box and got.instances[0].polygon == expected.instances[0].polygon
 
 
 def test_a_depth_file_without_its_valid_mask_is_bad(tmp_path):

@@ -9,13 +9,11 @@ must match the network exactly.
 from __future__ import annotations
 
 import os
-import pickle
-import warnings
-import zipfile
 from pathlib import Path
 
 import torch
 
+from ..io.torch_files import DataFileError, load_weights_only
 from ..network.config import CONFIGS, VIT_B, EncoderConfig
 from ..network.model import ThreeDOINet
 
@@ -33,17 +31,9 @@ def _first(names: list[str]) -> str:
 
 def _load_torch(path: Path) -> object:
     try:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")  # protocol notes from the safe unpickler, not for users
-            return torch.load(path, map_location="cpu", weights_only=True)
-    except pickle.UnpicklingError as exc:
-        reason = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
-        if "Weights only load failed" in str(exc):
-            reason = "it needs arbitrary unpickling (code or non-tensor objects), refused for safety"
-        raise CheckpointError(f"{path}: not a loadable checkpoint: {reason}") from None
-    except (RuntimeError, EOFError, zipfile.BadZipFile, OSError, ValueError) as exc:
-        first_line = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
-        raise CheckpointError(f"{path}: truncated or corrupt checkpoint ({first_line})") from None
+        return load_weights_only(path)
+    except DataFileError as exc:
+        raise CheckpointError(f"{path}: not a loadable checkpoint: {exc.reason}") from None
 
 
 def _load_safetensors(path: Path) -> dict[str, torch.Tensor]:
@@ -53,7 +43,7 @@ def _load_safetensors(path: Path) -> dict[str, torch.Tensor]:
     try:
         return load_file(str(path), device="cpu")
     except (SafetensorError, OSError, ValueError) as exc:
-        raise CheckpointError(f"{path}: truncated or corrupt safetensors file ({exc})") from None
+        raise CheckpointError(f"{path}: truncated or corrupt safetensors file ({' '.join(str(exc).split())})") from None
 
 
 def _is_safetensors(path: Path) -> bool:
@@ -71,8 +61,6 @@ def read_state_dict(path: str | os.PathLike) -> dict[str, torch.Tensor]:
     path = Path(path)
     if not path.is_file():
         raise CheckpointError(f"{path}: no such checkpoint file")
-    if path.stat().st_size == 0:
-        raise CheckpointError(f"{path}: empty file, not a checkpoint")
     if _is_safetensors(path):
         return _load_safetensors(path)
     obj = _load_torch(path)

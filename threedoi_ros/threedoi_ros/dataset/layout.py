@@ -29,6 +29,7 @@ import torch
 
 from ..io.files import atomic_path, write_text_atomic
 from ..io.images import ImageFileError, read_rgb, write_image_file
+from ..io.torch_files import DataFileError, load_weights_only, plain
 from .annotation import DatasetError, ImageAnnotation, image_source, parse_entry
 
 SPLITS = ("train", "val", "test")
@@ -160,14 +161,13 @@ class DatasetSplit:
 
 
 def _load_entries(path: Path) -> list:
+    """The file's image entries as plain data (numpy numbers and arrays accepted as numbers)."""
     if not path.is_file():
         raise ValueError(f"annotations: {path} not found")
     try:
-        entries = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:  # torch raises many types for a corrupt or unsafe file
-        raise ValueError(
-            f"annotations: cannot load {path} with weights_only=True ({str(exc).splitlines()[0]})"
-        ) from None
+        entries = plain(load_weights_only(path))
+    except DataFileError as exc:
+        raise ValueError(f"annotations: {exc}") from None
     if not isinstance(entries, list):
         raise ValueError(f"annotations: {path} holds a {type(entries).__name__}, expected a list of image entries")
     return entries

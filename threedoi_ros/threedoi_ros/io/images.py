@@ -22,14 +22,39 @@ class ImageFileError(ValueError):
         super().__init__(f"{path}: {reason}")
 
 
+_JPEG_START, _JPEG_END = b"\xff\xd8", b"\xff\xd9"
+_PNG_START, _PNG_END = b"\x89PNG\r\n\x1a\n", b"IEND"
+_END_SLACK = 64  # bytes some encoders append after the end marker
+
+
+def truncation(data: bytes) -> str | None:
+    """Why encoded JPEG or PNG bytes are cut short (no end marker), else None. OpenCV decodes a
+    truncated JPEG into an image grey below the cut, with only a warning on stderr."""
+    tail = data[-_END_SLACK:]
+    if data.startswith(_JPEG_START) and _JPEG_END not in tail:
+        return "truncated JPEG (no end-of-image marker)"
+    if data.startswith(_PNG_START) and _PNG_END not in tail:
+        return "truncated PNG (no IEND chunk)"
+    return None
+
+
+def decode_image(data: bytes, flags: int) -> tuple[np.ndarray | None, str | None]:
+    """cv2.imdecode of encoded bytes, refusing truncated JPEG/PNG: (pixels, None), or (None, why)."""
+    cut = truncation(data)
+    if cut is not None:
+        return None, cut
+    pixels = cv2.imdecode(np.frombuffer(data, np.uint8), flags) if data else None
+    return (pixels, None) if pixels is not None else (None, "cannot decode image (unknown format or corrupt)")
+
+
 def read_rgb(path: str | os.PathLike) -> np.ndarray:
     """An image file as HxWx3 uint8 RGB (EXIF orientation applied)."""
     path = Path(path)
     if not path.is_file():
         raise ImageFileError(path, "no such image file")
-    bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    bgr, why = decode_image(path.read_bytes(), cv2.IMREAD_COLOR)
     if bgr is None:
-        raise ImageFileError(path, "cannot decode image (unknown format or corrupt)")
+        raise ImageFileError(path, why)
     return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
 
 
@@ -42,12 +67,14 @@ def read_depth_file(path: str | os.PathLike) -> np.ndarray:
     if path.suffix.lower() == ".npy":
         try:
             depth = np.load(path, allow_pickle=False)
-        except ValueError as exc:
-            raise ImageFileError(path, f"not a plain numpy array ({exc})") from None
+        except (ValueError, OSError, EOFError) as exc:  # numpy's errors for foreign or cut-short files
+            raise ImageFileError(path, f"not a plain numpy array ({' '.join(str(exc).split())})") from None
+        if not isinstance(depth, np.ndarray):  # an .npz archive under another name
+            raise ImageFileError(path, "not a plain numpy array (an .npz archive)")
     else:
-        depth = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+        depth, why = decode_image(path.read_bytes(), cv2.IMREAD_UNCHANGED)
         if depth is None:
-            raise ImageFileError(path, "not a readable depth image")
+            raise ImageFileError(path, f"not a readable depth image: {why}")
     if depth.ndim != 2:
         raise ImageFileError(path, f"a depth image has one channel, this one has shape {depth.shape}")
     if depth.dtype not in (np.uint16, np.float32, np.float64):
