@@ -27,6 +27,10 @@ LABEL_KEYS = {"movable": "movable", "rigid": "rigid", "articulation": "kinematic
 
 # Normalised coordinates may overshoot [0, 1] by this much (annotation tools round at borders).
 COORD_TOLERANCE = 1e-3
+# The authors' images carry at most 15 instances (their 15 query slots) and polygons of tens to
+# hundreds of points; far larger entries are refused, so one entry cannot make a tool work for minutes.
+MAX_INSTANCES = 15
+MAX_POLYGON_POINTS = 10_000
 
 
 class DatasetError(ValueError):
@@ -163,6 +167,8 @@ def _polygon(raw: Mapping) -> tuple[tuple[float, float], ...]:
         return ()
     if len(value) < 3:
         raise ValueError(f"mask: a polygon needs at least 3 points, got {len(value)}")
+    if len(value) > MAX_POLYGON_POINTS:
+        raise ValueError(f"mask: a polygon of {len(value)} points, more than {MAX_POLYGON_POINTS}")
     points = tuple(_numbers(p, 2, "mask point") for p in value)
     for p in points:
         _in_unit_square(p, "mask point")
@@ -211,4 +217,6 @@ def parse_entry(raw: object, position: int) -> ImageAnnotation:
         raise DatasetError(name, f"instances: expected a list, got {type(instances).__name__}")
     if len(instances) == 0:
         raise DatasetError(name, "instances: no instance annotated")
+    if len(instances) > MAX_INSTANCES:
+        raise DatasetError(name, f"instances: {len(instances)}, more than the model's {MAX_INSTANCES} query slots")
     return ImageAnnotation(name, tuple(parse_instance(inst, name, i) for i, inst in enumerate(instances)))

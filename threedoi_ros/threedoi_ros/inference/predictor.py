@@ -26,7 +26,7 @@ from ..io.files import sha256_file
 from ..network.config import AFFORDANCE_HEIGHT, AFFORDANCE_WIDTH, CONFIGS, MODEL_HEIGHT, MODEL_WIDTH
 from ..network.model import ImageContext, ThreeDOINet
 from .postprocess import box_from_mask, low_res_to_model_frame, resize_maps
-from .preprocess import image_to_input, points_to_model, validate_image, validate_points
+from .preprocess import DEFAULT_LIMITS, InputLimits, image_to_input, points_to_model, validate_image, validate_points
 from .results import AxisPrediction, QueryResult
 from .runtime import Runtime, configure
 
@@ -51,8 +51,15 @@ class Predictor:
     encoder and the mask/affordance decoders, so many clicks on one image cost one encoding.
     """
 
-    def __init__(self, net: ThreeDOINet, runtime: Runtime, checkpoint_sha256: str | None = None) -> None:
+    def __init__(
+        self,
+        net: ThreeDOINet,
+        runtime: Runtime,
+        checkpoint_sha256: str | None = None,
+        limits: InputLimits = DEFAULT_LIMITS,
+    ) -> None:
         self.runtime = runtime
+        self.limits = limits  # what one set_image / predict may ask; a caller may set its own
         self.net = net.to(self.device).eval().requires_grad_(False)
         if self.runtime.dtype != torch.float32:
             self.net.use_fast_path(self.runtime.dtype)
@@ -131,7 +138,7 @@ class Predictor:
     @torch.inference_mode()
     def set_image(self, rgb: np.ndarray) -> None:
         """Encode an HxWx3 uint8 RGB image of any size and compute its depth."""
-        rgb = validate_image(rgb)
+        rgb = validate_image(rgb, limits=self.limits)
         start = time.perf_counter()
         context = self.net.encode(image_to_input(rgb, self.device), content_rows=MODEL_HEIGHT)
         depth = low_res_to_model_frame(self.net.decode_depth(context), (MODEL_HEIGHT, MODEL_WIDTH))
@@ -146,7 +153,7 @@ class Predictor:
         if self._context is None:
             raise RuntimeError("no image: call set_image first")
         size = self.image_size
-        pts = validate_points(points, size)
+        pts = validate_points(points, size, limits=self.limits)
         model_pts = points_to_model(pts, size)
         start = time.perf_counter()
         out = self.net.decode_queries(self._context, torch.from_numpy(model_pts).to(self.device, torch.float32))

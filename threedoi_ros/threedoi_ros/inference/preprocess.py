@@ -6,6 +6,8 @@ zero-padded at the bottom to 1024 x 1024.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 import torch
 from torch.nn import functional as F
@@ -16,7 +18,23 @@ IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 
 
-def validate_image(rgb: object, name: str = "rgb") -> np.ndarray:
+@dataclass(frozen=True)
+class InputLimits:
+    """What one call may ask, so that a single image or request can never make the model work for
+    minutes or allocate without bound: each query costs a few maps at the image's resolution."""
+
+    max_pixels: int = 4096 * 4096  # larger than any robot camera's frame
+    max_queries: int = 32
+
+    def __post_init__(self) -> None:
+        if self.max_pixels < 1 or not 1 <= self.max_queries <= 255:  # 255: the mono8 label image's labels
+            raise ValueError(f"input limits: max_pixels >= 1 and max_queries in 1..255, got {self}")
+
+
+DEFAULT_LIMITS = InputLimits()
+
+
+def validate_image(rgb: object, name: str = "rgb", limits: InputLimits = DEFAULT_LIMITS) -> np.ndarray:
     """The image as an HxWx3 uint8 array, or ValueError naming what is wrong with it."""
     if not isinstance(rgb, np.ndarray):
         raise ValueError(f"{name}: expected a numpy array, got {type(rgb).__name__}")
@@ -26,6 +44,8 @@ def validate_image(rgb: object, name: str = "rgb") -> np.ndarray:
         raise ValueError(f"{name}: expected shape (H, W, 3), got {rgb.shape}")
     if rgb.shape[0] == 0 or rgb.shape[1] == 0:
         raise ValueError(f"{name}: empty image of shape {rgb.shape}")
+    if rgb.shape[0] * rgb.shape[1] > limits.max_pixels:
+        raise ValueError(f"{name}: {rgb.shape[1]}x{rgb.shape[0]} is more than the {limits.max_pixels} pixels allowed")
     return rgb
 
 
@@ -48,11 +68,13 @@ def image_to_input(rgb: np.ndarray, device: torch.device) -> torch.Tensor:
     return out
 
 
-def validate_points(points: object, image_size: tuple[int, int], name: str = "points") -> np.ndarray:
+def validate_points(
+    points: object, image_size: tuple[int, int], name: str = "points", limits: InputLimits = DEFAULT_LIMITS
+) -> np.ndarray:
     """(N, 2) float64 pixel points (x, y) inside an image of (height, width), or ValueError."""
     try:
         arr = np.asarray(points, dtype=np.float64)
-    except (TypeError, ValueError) as exc:
+    except (TypeError, ValueError, OverflowError) as exc:
         raise ValueError(f"{name}: not a sequence of (x, y) numbers ({exc})") from None
     if arr.ndim == 1 and arr.shape == (2,):
         arr = arr[None, :]
@@ -60,6 +82,8 @@ def validate_points(points: object, image_size: tuple[int, int], name: str = "po
         raise ValueError(f"{name}: expected shape (N, 2), got {arr.shape}")
     if arr.shape[0] == 0:
         raise ValueError(f"{name}: no query points")
+    if arr.shape[0] > limits.max_queries:
+        raise ValueError(f"{name}: {arr.shape[0]} query points, more than the {limits.max_queries} allowed per call")
     bad = ~np.isfinite(arr).all(axis=1)
     if bad.any():
         raise ValueError(f"{name}: point {int(np.argmax(bad))} is not finite: {arr[bad][0].tolist()}")
