@@ -1,6 +1,7 @@
-"""The shipped Fast DDS profiles: the one for the Fast DDS installed here loads without a parser
-error, and the parser does reject a profile written for the other major version (so a silent
-fallback to the 3 s default would be caught)."""
+"""The shipped Fast DDS profiles: the one for Jazzy's Fast DDS 2 (the tested line: the wheels here)
+loads without a parser error through the variable Fast DDS 2 reads, and the parser does reject the
+profile written for Fast DDS 3 (so a file that is silently not read, or a silent fallback to the
+3 s default, would be caught)."""
 
 from __future__ import annotations
 
@@ -22,11 +23,16 @@ CREATE_WRITER = (
 )
 
 
+# Fast DDS 2.x (Jazzy) reads only this variable; 3.x renamed it FASTDDS_DEFAULT_PROFILES_FILE.
+PROFILE_VARIABLE = "FASTRTPS_DEFAULT_PROFILES_FILE"
+
+
 def _parser_errors(profile: Path) -> str:
-    env = os.environ | {"FASTDDS_DEFAULT_PROFILES_FILE": str(profile), "ROS_DOMAIN_ID": "71"}
+    env = os.environ | {PROFILE_VARIABLE: str(profile), "ROS_DOMAIN_ID": "71"}
     proc = subprocess.run([sys.executable, "-c", CREATE_WRITER], env=env, capture_output=True, text=True, timeout=120, check=False)
     assert proc.returncode == 0, proc.stderr
-    return "\n".join(line for line in proc.stderr.splitlines() if "XMLPARSER" in line)
+    # Fast DDS 2 logs parser errors on stdout, 3 on stderr
+    return "\n".join(line for line in (proc.stdout + proc.stderr).splitlines() if "XMLPARSER" in line)
 
 
 def test_both_profiles_say_the_same_in_their_own_spelling():
@@ -38,6 +44,6 @@ def test_both_profiles_say_the_same_in_their_own_spelling():
     assert "<HEARTBEAT>" in settings("fastdds_v3.xml", "heartbeat_period") and "<nanosec>100000000</nanosec>" in (CONFIG / "fastdds_v3.xml").read_text()
 
 
-def test_the_profile_for_this_fast_dds_loads_and_the_other_is_rejected():
-    assert _parser_errors(CONFIG / "fastdds_v3.xml") == ""  # the wheels here are Fast DDS 3 (Kilted)
-    assert "heartbeatPeriod" in _parser_errors(CONFIG / "fastdds_v2.xml")
+def test_the_jazzy_profile_loads_and_the_fast_dds_3_one_is_rejected():
+    assert _parser_errors(CONFIG / "fastdds_v2.xml") == ""  # the wheels here are Jazzy's Fast DDS 2.14
+    assert "heartbeat_period" in _parser_errors(CONFIG / "fastdds_v3.xml")
