@@ -1,0 +1,25 @@
+cmake_minimum_required(VERSION 3.16)
+project(threedoi_msgs NONE)
+
+# The generated C/C++ type support needs a compiler; the project itself has no sources.
+enable_language(C CXX)
+
+find_package(ament_cmake REQUIRED)
+find_package(rosidl_default_generators REQUIRED)
+find_package(std_msgs REQUIRED)
+find_package(geometry_msgs REQUIRED)
+find_package(sensor_msgs REQUIRED)
+
+rosidl_generate_interfaces(${PROJECT_NAME}
+  "msg/Classification.msg"
+  "msg/Interaction.msg"
+  "msg/InteractionArray.msg"
+  "srv/QueryInteractions.srv"
+  DEPENDENCIES std_msgs geometry_msgs sensor_msgs
+)
+
+include(cmake/wheel_include_dirs.cmake)
+threedoi_msgs_fix_wheel_include_dirs()
+
+ament_export_dependencies(rosidl_default_runtime)
+ament_package()

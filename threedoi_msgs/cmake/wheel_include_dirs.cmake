@@ -1,0 +1,32 @@
+# The ROS 2 wheels on PyPI export the include folders of the machine they were built on: their
+# `<pkg>__rosidl_generator_py` targets name `/opt/python/cp3XX-cp3XX/include/python3.XX` and that
+# machine's `.../site-packages/numpy/_core/include`, which CMake refuses as missing. Point such
+# entries at this build's Python and NumPy headers. Entries that exist (any ROS from apt or from
+# source) are left alone, so this does nothing outside a virtual environment of wheels.
+function(threedoi_msgs_fix_wheel_include_dirs)
+  find_package(Python3 REQUIRED COMPONENTS Interpreter Development NumPy)
+  get_property(targets DIRECTORY PROPERTY IMPORTED_TARGETS)
+  foreach(target IN LISTS targets)
+    get_target_property(dirs ${target} INTERFACE_INCLUDE_DIRECTORIES)
+    if(NOT dirs)
+      continue()
+    endif()
+    set(fixed "")
+    set(changed FALSE)
+    foreach(dir IN LISTS dirs)
+      if(NOT dir MATCHES "^\\$<" AND NOT EXISTS "${dir}" AND dir MATCHES "/include/python3\\.[0-9]+$")
+        list(APPEND fixed ${Python3_INCLUDE_DIRS})
+        set(changed TRUE)
+      elseif(NOT dir MATCHES "^\\$<" AND NOT EXISTS "${dir}" AND dir MATCHES "/numpy/(_core|core)/include$")
+        list(APPEND fixed ${Python3_NumPy_INCLUDE_DIRS})
+        set(changed TRUE)
+      else()
+        list(APPEND fixed "${dir}")
+      endif()
+    endforeach()
+    if(changed)
+      list(REMOVE_DUPLICATES fixed)
+      set_target_properties(${target} PROPERTIES INTERFACE_INCLUDE_DIRECTORIES "${fixed}")
+    endif()
+  endforeach()
+endfunction()
