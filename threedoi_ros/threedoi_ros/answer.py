@@ -7,6 +7,7 @@ Pure numpy/torch, shared by the ROS node and the offline tools; the message conv
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
@@ -25,13 +26,24 @@ class Lifted:
 
 @dataclass(frozen=True)
 class FrameAnswer:
+    """One frame's answer. The image-sized maps (`labels`, `affordance`) are computed on first use
+    only, so a caller that publishes neither does not pay for them."""
+
     results: list[QueryResult]
     lifted: list[Lifted]
     depth: MetricDepth  # metres at the image's resolution
     intrinsics: Intrinsics  # of the image; `calibrated` False for the default
-    labels: np.ndarray  # (H, W) uint8: 0 background, k = query k (1-based), overlaps by mask logit
-    affordance: np.ndarray  # (H, W) float32, per-pixel maximum over the queries
     depth_note: str | None  # why a given depth image was not used (the prior was), else None
+
+    @cached_property
+    def labels(self) -> np.ndarray:
+        """(H, W) uint8: 0 background, k = query k (1-based), overlaps by mask logit."""
+        return label_image(self.results)
+
+    @cached_property
+    def affordance(self) -> np.ndarray:
+        """(H, W) float32, per-pixel maximum over the queries."""
+        return affordance_at_input(self.results, self.depth.metres.shape)
 
 
 def answer_frame(
@@ -64,7 +76,7 @@ def answer_frame(
             lifted.append(Lifted(lift_result(r, depth.metres, camera, settings), None))
         except ValueError as exc:
             lifted.append(Lifted(None, str(exc)))
-    return FrameAnswer(results, lifted, depth, camera, label_image(results), affordance_at_input(results, (height, width)), depth_note)
+    return FrameAnswer(results, lifted, depth, camera, depth_note)
 
 
 def intrinsics_fit(intrinsics: Intrinsics, width: int, height: int) -> bool:
