@@ -3,10 +3,14 @@
 # z forward). A `has_*` flag that is false means the field beside it is all zeros and meaningless;
 # `note` says why (empty when everything the articulation calls for was computed).
 
-string GRASP_SOURCE_AFFORDANCE=affordance        # the affordance heatmap's peak on the part
-string GRASP_SOURCE_MASK_CENTROID=mask_centroid  # the heatmap was flat: the mask's centroid
-string MOTION_ROTATION=rotation                  # path_amounts in radians about the axis
-string MOTION_TRANSLATION=translation            # path_amounts in metres along sliding_direction
+# the affordance heatmap's peak on the part
+string GRASP_SOURCE_AFFORDANCE=affordance
+# the heatmap was flat: the mask's centroid
+string GRASP_SOURCE_MASK_CENTROID=mask_centroid
+# path_amounts in radians about the axis
+string MOTION_ROTATION=rotation
+# path_amounts in metres along sliding_direction
+string MOTION_TRANSLATION=translation
 
 # Position of the query in the request (0-based); its mask is label index + 1 in the masks image.
 uint32 index

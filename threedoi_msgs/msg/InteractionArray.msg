@@ -1,9 +1,13 @@
 # The answers for one image: one Interaction per query, in query order.
 
-string CAMERA_SOURCE_CAMERA_INFO=camera_info  # intrinsics from the CameraInfo (rescaled to the image if needed)
-string CAMERA_SOURCE_DEFAULT=default          # no camera info: the authors' default field of view
-string DEPTH_SOURCE_DEPTH_IMAGE=depth_image   # metric: the model's depth fitted to a registered depth image
-string DEPTH_SOURCE_PRIOR=prior               # not metric: the authors' depth prior, metres only plausible
+# intrinsics from the CameraInfo (rescaled to the image if needed)
+string CAMERA_SOURCE_CAMERA_INFO=camera_info
+# no camera info: the authors' default field of view
+string CAMERA_SOURCE_DEFAULT=default
+# metric: the model's depth fitted to a registered depth image
+string DEPTH_SOURCE_DEPTH_IMAGE=depth_image
+# not metric: the authors' depth prior, metres only plausible
+string DEPTH_SOURCE_PRIOR=prior
 
 # The header of the image answered (stamp and optical frame of every 3D value).
 std_msgs/Header header

@@ -13,7 +13,7 @@ from typing import Any, TypeVar
 import cv2
 import numpy as np
 
-from .messages import make_message
+from .messages import make_message, uint8_sequence
 
 M = TypeVar("M")
 
@@ -106,15 +106,19 @@ def array_to_image(array: np.ndarray, encoding: str, header: Any, image_cls: typ
         encoding=encoding,
         is_bigendian=0,
         step=int(arr.shape[1] * channels * arr.dtype.itemsize),
-        data=arr.tobytes(),
+        data=uint8_sequence(image_cls, arr),
     )
 
 
 def rgb_to_compressed(rgb: np.ndarray, fmt: str, header: Any, compressed_cls: type[M], quality: int = 90) -> M:
     """HxWx3 RGB -> CompressedImage (format "jpeg" or "png"), as image_transport names them."""
-    bgr = cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)
-    ext, params = (".jpg", [cv2.IMWRITE_JPEG_QUALITY, quality]) if fmt == "jpeg" else (".png", [])
+    return bgr_to_compressed(cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), fmt, header, compressed_cls, quality)
+
+
+def bgr_to_compressed(bgr: np.ndarray, fmt: str, header: Any, compressed_cls: type[M], quality: int = 90) -> M:
+    """HxWx3 BGR (what OpenCV draws) -> CompressedImage; `quality` is JPEG's (1..100, ignored for png)."""
+    ext, params = (".jpg", [cv2.IMWRITE_JPEG_QUALITY, int(quality)]) if fmt == "jpeg" else (".png", [])
     ok, encoded = cv2.imencode(ext, bgr, params)
     if not ok:
         raise ValueError(f"could not encode the image as {fmt}")
-    return make_message(compressed_cls, header=header, format=fmt, data=encoded.tobytes())
+    return make_message(compressed_cls, header=header, format=fmt, data=uint8_sequence(compressed_cls, encoded))

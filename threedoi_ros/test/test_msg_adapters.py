@@ -14,7 +14,7 @@ from std_msgs.msg import Header
 from visualization_msgs.msg import Marker
 
 import geometry_scenes as scenes
-from msg_adapters import camera_info, evaluation, image, interactions, markers, queries
+from msg_adapters import camera_info, evaluation, image, interaction_msgs, interactions, markers, queries
 from msg_adapters.messages import make_message
 from nodes import parameters
 from threedoi_ros.answer import FrameAnswer, Lifted, answer_frame
@@ -169,6 +169,65 @@ def test_interactions_json_document(answered):
             assert len(q["grasp"]["point_m"]) == 3 and q["grasp"]["source"] in ("affordance", "mask_centroid")
 
 
+def _close(a, b, digits: int) -> bool:
+    return np.allclose(np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64), atol=0.6 * 10.0**-digits, rtol=1e-6)
+
+
+@pytest.mark.parametrize("which", ["photo", "scenes"])
+def test_typed_interactions_hold_what_the_json_holds(which, answered, tiny_predictor, photos):
+    """~/interactions and ~/interactions/json are made from the same answer: field for field equal
+    (the JSON rounds). The scenes lift fully (grasp, axis, sliding direction, motion)."""
+    answer = answered if which == "photo" else _scene_answer(tiny_predictor, photos)
+    if answer.depth is None:  # the scene answer has no depth map: give it the photo's
+        answer = FrameAnswer(answer.results, answer.lifted, answered.depth, answer.intrinsics, None)
+    model = {"device": "cpu", "precision": "fp32"}
+    doc = interactions.interactions_document(answer, HEADER, model, latency_s=0.25)
+    msg = interaction_msgs.interaction_array(answer, HEADER, model, 0.25)
+    assert msg.header == HEADER and (msg.width, msg.height) == (doc["image"]["width"], doc["image"]["height"])
+    assert (msg.camera_source, msg.fx, msg.fy, msg.cx, msg.cy) == tuple(doc["camera"][k] for k in ("source", "fx", "fy", "cx", "cy"))
+    d = doc["depth"]
+    assert (msg.depth_metric, msg.depth_source, msg.depth_valid_pixels, msg.depth_note) == (d["metric"], d["source"], d["valid_pixels"], d["note"] or "")
+    assert _close([msg.depth_scale, msg.depth_shift_m, msg.depth_residual_m], [d["scale"], d["shift_m"], d["residual_m"]], 5)
+    assert (msg.device, msg.precision, round(msg.latency_s, 4)) == ("cpu", "fp32", doc["latency_s"])
+    assert len(msg.interactions) == len(doc["queries"])
+    complete = 0
+    for it, q in zip(msg.interactions, doc["queries"]):
+        assert it.index + 1 == q["index"] and _close([it.point.x, it.point.y], q["point"], 2) and it.point.z == 0.0
+        assert list(it.model_point) == q["model_point"]
+        for head in ("movable", "rigid", "articulation", "action"):
+            c = getattr(it, head)
+            assert c.label == q[head]["label"] and list(c.classes) == list(q[head]["probs"])
+            assert _close(c.probabilities, list(q[head]["probs"].values()), 6)
+        assert _close(it.box, q["box"], 2) and _close(it.box_normalized, q["box_normalized"], 6)
+        assert it.has_axis == (q["axis_segment"] is not None) and (not it.has_axis or _close(it.axis_2d, q["axis_segment"], 2))
+        assert _close(it.axis_params, q["axis_params"], 6) and _close([it.affordance_peak.x, it.affordance_peak.y], q["affordance_peak"], 2)
+        assert _close(it.affordance_max, q["affordance_max"], 6) and it.mask_area == q["mask_area"]
+        grasp = q["grasp"]
+        assert it.grasp_source == ("" if grasp is None else grasp["source"])
+        assert it.has_grasp == (grasp is not None and grasp["point_m"] is not None)
+        if it.has_grasp:
+            assert _close([it.grasp_point.x, it.grasp_point.y, it.grasp_point.z], grasp["point_m"], 4)
+            assert _close([it.grasp_pixel.x, it.grasp_pixel.y], grasp["pixel"], 2)
+        assert it.has_surface_normal == (q["surface_normal"] is not None)
+        if it.has_surface_normal:
+            assert _close([it.surface_normal.x, it.surface_normal.y, it.surface_normal.z], q["surface_normal"], 4)
+        assert it.has_rotation_axis == (q["axis_3d"] is not None)
+        if it.has_rotation_axis:
+            assert _close([it.axis_point.x, it.axis_point.y, it.axis_point.z], q["axis_3d"]["point_m"], 4)
+            assert _close([it.axis_direction.x, it.axis_direction.y, it.axis_direction.z], q["axis_3d"]["direction"], 4)
+        assert it.has_sliding_direction == (q["translation_direction"] is not None)
+        if it.has_sliding_direction:
+            assert _close([it.sliding_direction.x, it.sliding_direction.y, it.sliding_direction.z], q["translation_direction"], 4)
+        motion = q["motion"]
+        assert it.motion_type == ("" if motion is None else motion["type"]) and it.path_unit == ("" if motion is None else motion["unit"])
+        if motion is not None:
+            assert _close([[p.x, p.y, p.z] for p in it.grasp_path], motion["grasp_path_m"], 4) and _close(it.path_amounts, motion["amounts"], 4)
+        assert it.note == (q["note"] or "")
+        complete += it.has_grasp and (it.has_rotation_axis or it.has_sliding_direction) and bool(it.grasp_path)
+    if which == "scenes":
+        assert complete == 2  # the door rotates about its hinge, the drawer slides: every 3D field was compared
+
+
 def test_depth_that_cannot_be_fitted_falls_back_to_the_prior_and_says_why(tiny_predictor, photos):
     rgb = photos["AR_0Mi_dDnmF2Y_6_2610_15.jpg"]
     answer = answer_frame(tiny_predictor, rgb, np.array([[640.0, 360.0]]), sensor_depth=np.zeros((100, 100), np.uint16))
@@ -183,7 +242,7 @@ def _scene_answer(tiny_predictor, photos) -> FrameAnswer:
         Lifted(lift_interaction(door.mask, door.depth_m, door.intrinsics, "rotation", affordance=door.affordance_at(door.pixel(door.point(0.4, 0.0))), axis_segment_px=door.hinge_segment_px(), movable="one_hand"), None),
         Lifted(lift_interaction(drawer.mask, drawer.depth_m, drawer.intrinsics, "translation", movable="one_hand"), None),
     ]
-    return FrameAnswer(results, lifted, None, door.intrinsics, np.zeros((480, 640), np.uint8), np.zeros((480, 640), np.float32), None)
+    return FrameAnswer(results, lifted, None, door.intrinsics, None)
 
 
 def test_markers_per_query_and_kind_after_deleteall(tiny_predictor, photos):
