@@ -18,23 +18,30 @@ interaction_node:
     image_reliability: best_effort   # best_effort (sensor data) or reliable; see README "QoS"
     image_depth: 5           # history depth of image, camera_info, depth
     query_depth: 10          # history depth of the (reliable) query subscriptions
-    output_depth: 5          # history depth of the (reliable) outputs
+    output_depth: 5          # history depth of the outputs
+    output_reliability: reliable     # reliable (matches every subscriber) or best_effort (never resends)
     tracking: false          # true: answer the last query set on every new frame
     stamp_tolerance: 0.0     # s; stamped queries, depth images and camera infos match an image this close (0: exact)
     query_timeout: 2.0       # s a stamped query waits for its image (a frame for its own camera info)
     frame_cache: 30          # recent frames kept for stamped queries
     pending_queries: 16      # queries waiting for inference before the oldest is dropped
 
-    # Outputs (all under the node's namespace, ~/...).
+    # Outputs (all under the node's namespace, ~/...). A switched-on output is still computed and
+    # published only while it has a subscriber; nobody subscribed to any: no frame is even encoded.
+    # The service ~/query (threedoi_msgs/srv/QueryInteractions) is always offered while active.
     publish:
       masks: true            # ~/masks, mono8 label image
       affordance: true       # ~/affordance, 32FC1
       affordance_color: true # ~/affordance/color, bgr8
-      depth: true            # ~/depth, 32FC1 metres
+      depth: true            # ~/depth, 32FC1 metres, only when fitted to a depth image; with ~/depth/camera_info
+      depth_relative: true   # ~/depth/relative, 32FC1 from the depth prior (not metric), every answer
       overlay: true          # ~/overlay, bgr8 for rqt_image_view
+      overlay_compressed: true  # ~/overlay/compressed, JPEG, for viewing over Wi-Fi
       markers: true          # ~/markers, MarkerArray for RViz
-      interactions: true     # ~/interactions, JSON (schema threedoi_ros/interactions v1)
+      interactions: true     # ~/interactions, threedoi_msgs/InteractionArray
+      interactions_json: true   # ~/interactions/json, JSON (schema threedoi_ros/interactions v1)
       evaluation: false      # ~/evaluation, per-query model-frame data for offline scoring
+    overlay_jpeg_quality: 80 # JPEG quality of ~/overlay/compressed (1..100)
     motion:
       steps: 10              # poses per motion proposal
       max_rotation: 1.8      # rad a rotating part opens

@@ -13,7 +13,32 @@ from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescri
 from rclpy.node import Node
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 
-OUTPUTS = ("masks", "affordance", "affordance_color", "depth", "overlay", "markers", "interactions", "evaluation")
+# Each output's switch is publish.<name>; its topic is ~/<name> with "_" read as "/" (e.g.
+# ~/overlay/compressed). An output switched on is still computed and published only while it has
+# subscribers. `depth` also switches ~/depth/camera_info, published beside it.
+OUTPUTS = (
+    "masks", "affordance", "affordance_color", "depth", "depth_relative", "overlay", "overlay_compressed",
+    "markers", "interactions", "interactions_json", "evaluation",
+)
+OUTPUT_DESCRIPTIONS = {
+    "masks": "mono8 label image: 0 background, k the mask of query k",
+    "affordance": "32FC1 affordance probability, the per-pixel maximum over the queries",
+    "affordance_color": "bgr8 affordance heat drawn on the image",
+    "depth": "32FC1 metres, only when fitted to a registered depth image, with ~/depth/camera_info",
+    "depth_relative": "32FC1 depth from the authors' prior: metres only plausible, never metric",
+    "overlay": "bgr8 picture of every answer on the image (rqt_image_view)",
+    "overlay_compressed": "the overlay as JPEG (CompressedImage), for viewing over Wi-Fi",
+    "markers": "MarkerArray of the 3D interactions for RViz",
+    "interactions": "threedoi_msgs/InteractionArray, the typed answers",
+    "interactions_json": "the answers as JSON (schema threedoi_ros/interactions v1) for tools without threedoi_msgs",
+    "evaluation": "per-query model-frame data for offline scoring",
+}
+
+
+def output_topic(name: str) -> str:
+    """The private topic of an output: `overlay_compressed` -> `~/overlay/compressed`; the camera
+    info published with ~/depth (`depth_camera_info`) is `~/depth/camera_info`."""
+    return "~/depth/camera_info" if name == "depth_camera_info" else "~/" + name.replace("_", "/")
 
 
 @dataclass(frozen=True)
@@ -43,7 +68,10 @@ SPECS: tuple[Spec, ...] = (
          choices=("best_effort", "reliable")),
     Spec("image_depth", 5, "QoS history depth of the image, camera_info and depth subscriptions", range=(1, 1000)),
     Spec("query_depth", 10, "QoS history depth of the query subscriptions (always reliable)", range=(1, 1000)),
-    Spec("output_depth", 5, "QoS history depth of the outputs (reliable, so both kinds of subscriber match)", range=(1, 1000)),
+    Spec("output_depth", 5, "QoS history depth of the outputs", range=(1, 1000)),
+    Spec("output_reliability", "reliable",
+         "QoS reliability of the outputs. reliable matches both kinds of subscriber and loses nothing; best_effort "
+         "matches only best-effort subscribers and never resends a lost fragment", choices=("reliable", "best_effort")),
     Spec("tracking", False, "keep the last query set active and answer it on every new frame; false answers each query once",
          read_only=False),
     Spec("stamp_tolerance", 0.0, "seconds: a stamped query, a depth image or a camera info matches a colour image this close in time (0: exact)",
@@ -51,8 +79,9 @@ SPECS: tuple[Spec, ...] = (
     Spec("query_timeout", 2.0, "seconds a stamped query waits for its image before it is dropped (and a frame for its own camera info when the latest is for another image size)", range=(0.01, 3600.0), read_only=False),
     Spec("frame_cache", 30, "recent colour frames kept for stamped queries", range=(1, 1000)),
     Spec("pending_queries", 16, "queries waiting for inference before the oldest is dropped", range=(1, 1000)),
-    *(Spec(f"publish.{name}", name != "evaluation", f"publish ~/{name.replace('_', '/')}" + (" (per-query model-frame data for offline scoring)" if name == "evaluation" else ""))
+    *(Spec(f"publish.{name}", name != "evaluation", f"offer {output_topic(name)} ({OUTPUT_DESCRIPTIONS[name]}); computed only while subscribed")
       for name in OUTPUTS),
+    Spec("overlay_jpeg_quality", 80, "JPEG quality of ~/overlay/compressed", range=(1, 100), read_only=False),
     Spec("motion.steps", 10, "poses in each motion proposal", range=(2, 200), read_only=False),
     Spec("motion.max_rotation", 1.8, "radians a rotating part opens in the proposal (the authors' animation)", range=(0.01, 6.3), read_only=False),
     Spec("motion.max_translation", 0.40, "metres a sliding part opens in the proposal", range=(0.001, 5.0), read_only=False),
@@ -96,7 +125,8 @@ class Settings:
         return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=int(self["query_depth"]), reliability=ReliabilityPolicy.RELIABLE)
 
     def output_qos(self) -> QoSProfile:
-        return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=int(self["output_depth"]), reliability=ReliabilityPolicy.RELIABLE)
+        reliability = ReliabilityPolicy.RELIABLE if self["output_reliability"] == "reliable" else ReliabilityPolicy.BEST_EFFORT
+        return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=int(self["output_depth"]), reliability=reliability)
 
 
 def read(node: Node) -> Settings:

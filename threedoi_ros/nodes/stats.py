@@ -17,16 +17,30 @@ class NodeStats:
     depth_in: int = 0
     camera_info_in: int = 0
     frames_processed: int = 0
+    frames_unheard: int = 0  # tracked frames not answered: nobody subscribed to any output
     images_encoded: int = 0
     queries_in: int = 0
     queries_answered: int = 0
+    queries_unheard: int = 0  # queries not answered: nobody subscribed to any output
+    requests_in: int = 0  # ~/query service calls
+    requests_answered: int = 0
+    requests_refused: int = 0
     bad_messages: int = 0
+    published: dict = field(default_factory=dict)  # output name -> messages published
     latencies: deque = field(default_factory=lambda: deque(maxlen=WINDOW))
     lock: threading.Lock = field(default_factory=threading.Lock)
 
     def count(self, name: str, n: int = 1) -> None:
         with self.lock:
             setattr(self, name, getattr(self, name) + n)
+
+    def count_published(self, output: str) -> None:
+        with self.lock:
+            self.published[output] = self.published.get(output, 0) + 1
+
+    def published_counts(self) -> dict[str, int]:
+        with self.lock:
+            return dict(self.published)
 
     def record_latency(self, seconds: float) -> None:
         with self.lock:

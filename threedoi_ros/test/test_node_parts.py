@@ -85,3 +85,44 @@ def test_latency_percentiles():
         stats.record_latency(v / 100)
     p50, p95 = stats.latency_percentiles()
     assert abs(p50 - 0.505) < 1e-9 and abs(p95 - 0.9505) < 1e-9
+
+
+def test_worker_serves_requests_first_and_hands_back_what_it_drops():
+    release = threading.Event()
+    done: list[int] = []
+    dropped: list[int] = []
+
+    def process(job: Job) -> None:
+        release.wait(10)
+        done.append(job.frame.stamp[0])
+
+    worker = InferenceWorker(process, lambda job, exc: None, max_queries=1, on_dropped=lambda job: dropped.append(job.frame.stamp[0]))
+    worker.submit(Job(_frame(1), np.zeros((1, 2)), tracking=False, received=0.0))
+    deadline = time.monotonic() + 10
+    while not worker.busy and time.monotonic() < deadline:
+        time.sleep(0.01)
+    assert worker.busy  # job 1 is being processed and blocks
+    worker.submit(Job(_frame(2), np.zeros((1, 2)), tracking=False, received=0.0))
+    worker.submit(Job(_frame(3), np.zeros((1, 2)), tracking=False, received=0.0))  # pushes 2 out
+    worker.submit(Job(_frame(4), np.zeros((1, 2)), tracking=True, received=0.0))
+    worker.submit(Job(_frame(5), np.zeros((1, 2)), tracking=True, received=0.0))  # replaces 4
+    worker.submit(Job(_frame(6), np.zeros((1, 2)), tracking=False, received=0.0, request="a service call"))
+    assert dropped == [2, 4]
+    release.set()
+    deadline = time.monotonic() + 10
+    while len(done) < 4 and time.monotonic() < deadline:
+        time.sleep(0.01)
+    assert done == [1, 6, 3, 5]  # the request overtakes the waiting query and frame
+
+    release.clear()
+    worker.submit(Job(_frame(7), np.zeros((1, 2)), tracking=False, received=0.0))
+    while not worker.busy and time.monotonic() < deadline:
+        time.sleep(0.01)
+    worker.submit(Job(_frame(8), np.zeros((1, 2)), tracking=False, received=0.0, request="waiting"))
+    started = time.monotonic()
+    assert worker.stop(timeout=30, keep_waiting=lambda: False) is False  # job 7 still running: not waited for
+    assert time.monotonic() - started < 5 and dropped == [2, 4, 8]
+    worker.submit(Job(_frame(9), np.zeros((1, 2)), tracking=False, received=0.0))
+    assert dropped == [2, 4, 8, 9]  # a stopped worker takes nothing
+    release.set()
+    assert worker.stop(timeout=10) is True and done[-1] == 7
