@@ -18,15 +18,17 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from ament_index_python.packages import PackageNotFoundError, get_package_share_directory
 from rosbags.highlevel import AnyReader, AnyReaderError
 from rosbags.interfaces import Connection, Qos, QosDurability, QosHistory, QosLiveliness, QosReliability, QosTime
 from rosbags.rosbag2 import ReaderError, StoragePlugin, Writer, WriterError
-from rosbags.typesys import Stores, get_typestore
+from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 from rosbags.typesys.store import Typestore
 
 from .topics import QosSpec
 
 BAG_VERSION = 9  # rosbag2 metadata version of Jazzy
+OWN_MESSAGES = "threedoi_msgs"  # the interface package beside threedoi_ros (InteractionArray on ~/interactions)
 
 
 class BagError(ValueError):
@@ -35,8 +37,25 @@ class BagError(ValueError):
 
 @functools.cache
 def typestore() -> Typestore:
-    """Jazzy's message definitions: the schemas written into every bag."""
-    return get_typestore(Stores.ROS2_JAZZY)
+    """Jazzy's message definitions, plus threedoi_msgs' where that package is installed: the
+    schemas written into every bag."""
+    store = get_typestore(Stores.ROS2_JAZZY)
+    store.register(own_message_types())
+    return store
+
+
+def own_message_types() -> dict[str, Any]:
+    """threedoi_msgs' message definitions as rosbags types, read from the .msg files the package
+    installs (found through the ament index); empty where the package is not installed, so
+    bags without its types read and write as before."""
+    try:
+        share = Path(get_package_share_directory(OWN_MESSAGES))
+    except (PackageNotFoundError, OSError):  # not installed, or no ament index at all (AMENT_PREFIX_PATH unset)
+        return {}
+    types: dict[str, Any] = {}
+    for path in sorted((share / "msg").glob("*.msg")):
+        types.update(get_types_from_msg(path.read_text(encoding="utf-8"), f"{OWN_MESSAGES}/msg/{path.stem}"))
+    return types
 
 
 def message_class(msgtype: str) -> type:

@@ -79,14 +79,15 @@ class Recorder:
 
     def settle(self, limit_s: float, quiet_s: float = 0.2) -> bool:
         """Keep recording until each of the node's own outputs has as many messages as there are
-        answers, then `quiet_s` without news; False if `limit_s` ran out first.
+        answers (topics.OCCASIONAL_OUTPUTS aside), then `quiet_s` without news; False if
+        `limit_s` ran out first.
 
         Outputs of one answer travel on separate topics and need not arrive in order: a large
         message whose fragment was lost is repaired only at the writer's next heartbeat (Fast
         DDS: every 3 s), long after the ~/evaluation of the same frame.
         """
         own = self.evaluation_topic.rsplit("/", 1)[0] + "/"
-        per_answer = [t for t in self._subscriptions if t.startswith(own)]
+        per_answer = [t for t in self._subscriptions if t.startswith(own) and t[len(own):] not in topics.OCCASIONAL_OUTPUTS]
 
         def complete() -> bool:
             caught_up = all(self.counts.get(t, 0) >= len(self.answers) + len(self.repeated) for t in per_answer)

@@ -12,14 +12,15 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from nodes.launcher import NodeProcess
+from nodes.parameters import OUTPUTS
 
 from . import topics
 from .graph import Harness
 
-# The node's outputs other than ~/evaluation (nodes/parameters.py OUTPUTS), switched off by --record evaluation.
 # Seconds discovery may report a node's publishers apart (they are created together at configure).
 DISCOVERY_GRACE_S = 1.0
-OTHER_OUTPUTS = ("masks", "affordance", "affordance_color", "depth", "overlay", "markers", "interactions")
+# The node's outputs other than ~/evaluation, switched off by --record evaluation.
+OTHER_OUTPUTS = tuple(name for name in OUTPUTS if name != topics.EVALUATION)
 
 
 class NodeUnavailable(ConnectionError):

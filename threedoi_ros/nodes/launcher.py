@@ -97,14 +97,27 @@ class NodeProcess:
         return code
 
     def stop(self, timeout: float = 20.0) -> int:
-        """SIGINT (a clean rclpy shutdown), then SIGKILL if it does not end in time."""
-        if self.running():
-            self.process.send_signal(2)
-            try:
-                return self.wait(timeout)
-            except subprocess.TimeoutExpired:
-                self.process.kill()
-        return self.wait(timeout)
+        """SIGINT (a clean rclpy shutdown), then SIGKILL if it does not end in time; returns once
+        the node has ended and been reaped, with its exit status.
+
+        A SIGINT or SIGTERM to this process while it stops the node (say a SIGTERM whose handler
+        raises SystemExit, arriving just after rclpy's own handler ended a spin) must not cut the
+        wait short and leave the node running or unreaped: on the main thread both are blocked
+        until the node is gone, and delivered then.
+        """
+        on_main = threading.current_thread() is threading.main_thread()
+        previous = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT, signal.SIGTERM}) if on_main else None
+        try:
+            if self.running():
+                self.process.send_signal(signal.SIGINT)
+                try:
+                    return self.wait(timeout)
+                except subprocess.TimeoutExpired:
+                    self.process.kill()
+            return self.wait(timeout)
+        finally:
+            if previous is not None:
+                signal.pthread_sigmask(signal.SIG_SETMASK, previous)
 
     def wait_for_output(self, text: str, timeout: float) -> bool:
         deadline = time.monotonic() + timeout

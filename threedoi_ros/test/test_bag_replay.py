@@ -32,7 +32,8 @@ from threedoi_ros.scoring import ImagePrediction, Scorer
 
 pytestmark = pytest.mark.ros
 
-OUTPUTS = ("masks", "affordance", "affordance/color", "depth", "overlay", "markers", "interactions", "evaluation")
+# Every output the node publishes for every answer (no depth image is played: ~/depth, metric only, stays silent).
+OUTPUTS = ("masks", "affordance", "affordance/color", "depth/relative", "overlay", "overlay/compressed", "markers", "interactions", "interactions/json", "evaluation")
 REPORT_FILES = ("report.md", "results.json", "per_instance.csv", "per_image.csv", "columns.png", "contact_sheet.png", "confusion_movable.png", "confusion_rigid.png", "confusion_articulation.png", "confusion_action.png")
 NODE = "/interaction_node/"
 
@@ -109,13 +110,17 @@ def test_the_recording_holds_every_output_of_every_frame(first_run, whirl):
     by_topic: dict[str, list] = {}
     for topic, _, msg in recorded(recording):
         by_topic.setdefault(topic, []).append(msg)
-    for name in ("masks", "affordance", "affordance/color", "depth", "overlay"):
+    assert counts[NODE + "depth"] == 0 and counts[NODE + "depth/camera_info"] == 0
+    for name in ("masks", "affordance", "affordance/color", "depth/relative", "overlay"):
         msgs = by_topic[NODE + name]
         assert [(m.header.stamp.sec, m.header.stamp.nanosec) for m in msgs] == stamps, name
         assert all((m.height, m.width, m.header.frame_id) == (512, 512, topics.FRAME_ID) for m in msgs), name
     assert [(m.markers[0].header.stamp.sec, m.markers[0].header.stamp.nanosec) for m in by_topic[NODE + "markers"]] == stamps
-    for name in ("interactions", "evaluation"):
+    for name in ("interactions/json", "evaluation"):
         assert [tuple(json.loads(m.data)["stamp"].values()) for m in by_topic[NODE + name]] == stamps, name
+    typed = by_topic[NODE + "interactions"]  # threedoi_msgs/InteractionArray, decoded from the schema in the bag
+    assert [(m.header.stamp.sec, m.header.stamp.nanosec) for m in typed] == stamps and all(len(m.interactions) == 4 for m in typed)
+    assert [(m.header.stamp.sec, m.header.stamp.nanosec) for m in by_topic[NODE + "overlay/compressed"]] == stamps
     log = [json.loads(m.data) for m in by_topic[topics.REPLAY_LOG]]
     assert [e["image"] for e in log] == ["dishwasher_000000.png", "oven_000000.png"] and all(e["latency_s"] > 0 for e in log)
 
@@ -207,7 +212,7 @@ def test_a_bag_of_own_images_is_replayed_and_recorded_without_scores(tmp_path):
     assert done.returncode == 0, done.stdout + done.stderr
     assert "replayed 1 frames: 1 answered, 0 missed" in done.stdout and "nothing scored" in done.stdout
     assert not (tmp_path / "out" / "report.md").exists()
-    (answer,) = [m for t, _, m in recorded(tmp_path / "out" / "recording") if t == NODE + "interactions"]
+    (answer,) = [m for t, _, m in recorded(tmp_path / "out" / "recording") if t == NODE + "interactions/json"]
     assert [q["point"] for q in json.loads(answer.data)["queries"]] == [[100.0, 200.0], [300.0, 400.0]]
 
 
