@@ -1,15 +1,24 @@
 #!/usr/bin/env python3
-"""Measure the interaction node over real DDS on this machine and print a table.
+"""Measure the interaction node over real DDS on this machine against `predict` itself, in one table.
 
-1. Latency: image publish -> the last output of that frame, p50/p95 over --frames frames (ViT-B,
-   fp32 and the fastest precision the machine has), one frame at a time with 5 tracked queries.
-2. Load: a 30 Hz image stream for --seconds seconds: the node's CPU use, memory, and how many
-   frames it answered and dropped.
+1. The node, started from install/ with 5 tracked queries, one frame at a time: click-to-answer is
+   image publish -> the last subscribed output of that frame arriving here, p50/p95 over --frames
+   frames, with (a) ~/interactions and ~/markers subscribed, (b) every output the node offers by
+   default subscribed. Outputs are computed only for listeners, so (a) is the manipulation-stack
+   case and (b) everything a person could look at besides.
+2. `predict`: the same image and queries through a Predictor in this process (set_image, then
+   predict for the 5 points, as the node does for every new frame), one run before each of the
+   node's frames while the node is idle: on a shared machine whose load drifts, both see the same.
+   The node also reports its own inference time per answer (diagnostics "inference p50 s": encoding,
+   prediction and lifting of the very same frames), so what the node adds is read twice: against
+   predict in this process, and against the node's own inference, which no load drift separates.
+3. With --seconds S, also a 30 Hz image stream for S seconds with every output subscribed: the
+   node's CPU use, memory, and how many frames it answered and dropped.
 
-Needs the colcon install sourced (source install/setup.bash) or run from scripts/, which finds it.
-The node and the probe inherit the environment, so a Fast DDS profile exported beforehand
-(FASTDDS_DEFAULT_PROFILES_FILE=config/fastdds_v3.xml) applies to both; the table says which.
-Usage: .venv/bin/python scripts/measure_node.py [--checkpoint PATH] [--frames 20] [--seconds 60]
+Run after scripts/setup (it builds install/). The node and the probe inherit the environment, so a
+Fast DDS profile exported beforehand (FASTRTPS_DEFAULT_PROFILES_FILE=threedoi_ros/config/fastdds_v2.xml
+for Jazzy) applies to both; the table says which.
+Usage: .venv/bin/python scripts/measure_node.py [--checkpoint synthetic:vit_b] [--frames 10] [--seconds 0]
 """
 
 from __future__ import annotations
@@ -19,7 +28,6 @@ import json
 import os
 import statistics
 import sys
-import tempfile
 import time
 from pathlib import Path
 
@@ -31,45 +39,66 @@ from builtin_interfaces.msg import Time  # noqa: E402
 from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
 from geometry_msgs.msg import Point32, PolygonStamped  # noqa: E402
 from rclpy.qos import QoSProfile, ReliabilityPolicy  # noqa: E402
-from sensor_msgs.msg import Image  # noqa: E402
+from sensor_msgs.msg import CameraInfo, CompressedImage, Image  # noqa: E402
 from std_msgs.msg import Header, String  # noqa: E402
 from visualization_msgs.msg import MarkerArray  # noqa: E402
 
-from msg_adapters.image import array_to_image  # noqa: E402
 from bags.graph import Harness  # noqa: E402
+from msg_adapters.image import array_to_image  # noqa: E402
 from nodes.launcher import NodeProcess, workspace_env  # noqa: E402
 from threedoi_ros.benchmark import cpu_model, format_table  # noqa: E402
-from threedoi_ros.checkpoint import make_test_checkpoint  # noqa: E402
 from threedoi_ros.image_file import read_rgb  # noqa: E402
-from threedoi_ros.runtime import cpu_has_amx_bf16  # noqa: E402
+from threedoi_ros.predictor import Predictor  # noqa: E402
 
 RELIABLE = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
-OUTPUTS = {"masks": Image, "affordance": Image, "affordance/color": Image, "depth": Image, "overlay": Image, "markers": MarkerArray, "interactions": String}
 PHOTO = REPO / "threedoi_ros" / "test" / "data" / "images" / "AR_0Mi_dDnmF2Y_6_2610_15.jpg"
+POINTS = ((200, 200), (640, 360), (1000, 500), (300, 600), (1100, 150))
 DOMAIN = 57
 
 
-class Probe:
-    """Publishes frames and notes when each output of each stamp arrives."""
+def output_types() -> dict[str, type]:
+    """Every output the node offers by default and publishes for every answer (~/depth and its
+    camera info need a depth image, which is not sent), by topic name under the node."""
+    from threedoi_msgs.msg import InteractionArray
 
-    def __init__(self) -> None:
+    return {
+        "interactions": InteractionArray, "markers": MarkerArray, "interactions/json": String, "masks": Image,
+        "affordance": Image, "affordance/color": Image, "depth/relative": Image, "overlay": Image, "overlay/compressed": CompressedImage,
+    }
+
+
+class Probe:
+    """Publishes frames and notes when each subscribed output of each stamp arrives."""
+
+    def __init__(self, outputs: dict[str, type]) -> None:
         self.harness = Harness("measure_node", domain_id=DOMAIN)
         self.node = self.harness.node
         self.images = self.node.create_publisher(Image, "/image", RELIABLE)
         self.queries = self.node.create_publisher(PolygonStamped, "/query_points", RELIABLE)
+        self.outputs = outputs
         self.arrivals: dict[int, dict[str, float]] = {}
         self.diagnostics: list[DiagnosticArray] = []
-        for name, kind in OUTPUTS.items():
+        for name, kind in outputs.items():
             self.node.create_subscription(kind, f"/interaction_node/{name}", lambda m, n=name: self._arrived(n, m), RELIABLE)
         self.node.create_subscription(DiagnosticArray, "/diagnostics", self.diagnostics.append, 10)
 
     def _arrived(self, name: str, msg) -> None:
+        now = time.monotonic()
         header = msg.markers[0].header if name == "markers" else getattr(msg, "header", None)
         sec = header.stamp.sec if header is not None else json.loads(msg.data)["stamp"]["sec"]
-        self.arrivals.setdefault(sec, {})[name] = time.monotonic()
+        self.arrivals.setdefault(sec, {})[name] = now
+
+    def values(self) -> dict[str, str]:
+        return {kv.key: kv.value for kv in self.diagnostics[-1].status[0].values} if self.diagnostics else {}
+
+    def ready(self) -> bool:
+        """The node subscribes to the inputs and reports every one of our subscriptions."""
+        listed = set(self.values().get("outputs subscribed", "").split(", "))
+        wanted = {n.replace("/", "_") for n in self.outputs}
+        return self.images.get_subscription_count() > 0 and self.queries.get_subscription_count() > 0 and wanted <= listed
 
     def complete(self, sec: int) -> bool:
-        return len(self.arrivals.get(sec, {})) == len(OUTPUTS)
+        return len(self.arrivals.get(sec, {})) == len(self.outputs)
 
 
 def _header(sec: int) -> Header:
@@ -88,74 +117,109 @@ def _rss_mib(pid: int) -> float:
     return float("nan")
 
 
-def run_precision(checkpoint: Path, precision: str, frames: int, seconds: float, rgb: np.ndarray) -> dict[str, object]:
+def _percentiles(values: list[float]) -> dict[str, float]:
+    return {"p50": statistics.median(values), "p95": float(np.percentile(values, 95)), "max": max(values)}
+
+
+def timed_predict(predictor: Predictor, rgb: np.ndarray) -> float:
+    """Seconds for set_image + predict on a fresh copy of the frame, as the node does per frame."""
+    image = rgb.copy()
+    start = time.perf_counter()
+    predictor.set_image(image)
+    predictor.predict(np.array(POINTS, dtype=np.float64))
+    return time.perf_counter() - start
+
+
+def measure_node(predictor: Predictor, checkpoint: str, precision: str, frames: int, rgb: np.ndarray, label: str, outputs: dict[str, type],
+                 seconds: float = 0.0) -> tuple[dict[str, object], list[float]]:
+    """The node's click-to-answer over `frames` frames (after one to warm up), and predict's time
+    measured in this process just before each of them (the node idle meanwhile)."""
     env = workspace_env(REPO / "install") | {"ROS_DOMAIN_ID": str(DOMAIN)}
-    node = NodeProcess({"checkpoint": str(checkpoint), "precision": precision, "image_reliability": "reliable", "tracking": True, "diagnostics_period": 1.0}, env=env)
-    probe = Probe()
+    node = NodeProcess({"checkpoint": checkpoint, "precision": precision, "image_reliability": "reliable", "tracking": True, "diagnostics_period": 0.5}, env=env)
+    probe = Probe(outputs)
     spin_until = probe.harness.spin_until
     try:
-        if not spin_until(lambda: probe.images.get_subscription_count() > 0 and probe.queries.get_subscription_count() > 0, 180):
-            raise RuntimeError(f"node did not come up:\n{node.output()}")
+        if not spin_until(probe.ready, 180):
+            raise RuntimeError(f"node did not come up:\n{node.output()[-3000:]}")
         query = PolygonStamped(header=_header(0))
-        query.polygon.points = [Point32(x=float(x), y=float(y)) for x, y in ((200, 200), (640, 360), (1000, 500), (300, 600), (1100, 150))]
+        query.polygon.points = [Point32(x=float(x), y=float(y)) for x, y in POINTS]
         probe.queries.publish(query)
-        image_msgs = {}
-        latencies = []
+        latencies, predicts = [], []
         for i in range(frames + 1):  # frame 0 warms up
             sec = i + 1
-            msg = image_msgs.setdefault(sec, array_to_image(rgb, "rgb8", _header(sec), Image))
+            alone = timed_predict(predictor, rgb)
+            msg = array_to_image(rgb, "rgb8", _header(sec), Image)
             start = time.monotonic()
             probe.images.publish(msg)
-            if not spin_until(lambda: probe.complete(sec), 120):
+            if not spin_until(lambda: probe.complete(sec), 300):
                 raise RuntimeError(f"frame {sec} not answered:\n{node.output()[-3000:]}")
             if i:
                 latencies.append(max(probe.arrivals[sec].values()) - start)
-        rss_start, cpu_start, wall_start = _rss_mib(node.pid), _cpu_seconds(node.pid), time.monotonic()
-        rss_peak, sent, sec = rss_start, 0, 10_000
-        next_frame = time.monotonic()
-        while time.monotonic() - wall_start < seconds:
-            now = time.monotonic()
-            if now >= next_frame:
-                sec += 1
-                probe.images.publish(array_to_image(rgb, "rgb8", _header(sec), Image))
-                sent += 1
-                next_frame += 1 / 30
-                rss_peak = max(rss_peak, _rss_mib(node.pid))
-            spin_until(lambda: time.monotonic() >= next_frame, max(0.0, next_frame - time.monotonic()))
-        wall = time.monotonic() - wall_start
-        cpu = _cpu_seconds(node.pid) - cpu_start
-        probe.harness.spin_for(3.0)
-        answered = sum(1 for s in probe.arrivals if s > 10_000 and probe.complete(s))
-        values = {kv.key: kv.value for kv in probe.diagnostics[-1].status[0].values} if probe.diagnostics else {}
-        return {
-            "precision": values.get("precision", precision),
-            "p50": statistics.median(latencies), "p95": float(np.percentile(latencies, 95)), "max": max(latencies),
-            "sent": sent, "answered": answered, "dropped": values.get("frames dropped", "?"),
-            "cpu": 100 * cpu / wall, "rss_start": rss_start, "rss_peak": rss_peak, "rss_end": _rss_mib(node.pid),
-        }
+                predicts.append(alone)
+        if not spin_until(lambda: probe.values().get("frames processed") == str(frames + 1), 30):  # diagnostics after the last frame
+            raise RuntimeError(f"the node's diagnostics never counted {frames + 1} frames: {probe.values()}")
+        row: dict[str, object] = {"what": f"node, {label}", "precision": probe.values().get("precision", precision), **_percentiles(latencies),
+                                  "inference_p50": float(probe.values()["inference p50 s"])}
+        if seconds > 0:
+            row.update(_stream(probe, node, rgb, seconds))
+        return row, predicts
     finally:
         probe.harness.close()
         node.stop()
 
 
+def _stream(probe: Probe, node: NodeProcess, rgb: np.ndarray, seconds: float) -> dict[str, object]:
+    """A 30 Hz stream for `seconds`: what the node answered, dropped, and used."""
+    spin_until = probe.harness.spin_until
+    rss_start, cpu_start, wall_start = _rss_mib(node.pid), _cpu_seconds(node.pid), time.monotonic()
+    rss_peak, sent, sec = rss_start, 0, 10_000
+    next_frame = time.monotonic()
+    while time.monotonic() - wall_start < seconds:
+        if time.monotonic() >= next_frame:
+            sec += 1
+            probe.images.publish(array_to_image(rgb, "rgb8", _header(sec), Image))
+            sent += 1
+            next_frame += 1 / 30
+            rss_peak = max(rss_peak, _rss_mib(node.pid))
+        spin_until(lambda: time.monotonic() >= next_frame, max(0.0, next_frame - time.monotonic()))
+    wall = time.monotonic() - wall_start
+    cpu = _cpu_seconds(node.pid) - cpu_start
+    probe.harness.spin_for(3.0)
+    answered = sum(1 for s in probe.arrivals if s > 10_000 and probe.complete(s))
+    return {"sent": sent, "answered": answered, "dropped": probe.values().get("frames dropped", "?"), "cpu": 100 * cpu / wall,
+            "rss": f"{rss_start:.0f} / {rss_peak:.0f} / {_rss_mib(node.pid):.0f}"}
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--checkpoint", help="ViT-B checkpoint (default: synthetic ViT-B weights in a temporary file; same cost)")
-    parser.add_argument("--frames", type=int, default=20)
-    parser.add_argument("--seconds", type=float, default=60.0)
+    parser.add_argument("--checkpoint", default="synthetic:vit_b", help="checkpoint spec for both (default: synthetic ViT-B weights; same cost as the released ones)")
+    parser.add_argument("--precision", default="auto", help="the node's precision parameter, used for predict too (default auto)")
+    parser.add_argument("--frames", type=int, default=10)
+    parser.add_argument("--seconds", type=float, default=0.0, help="also a 30 Hz stream for this long with every output subscribed (default: none)")
     args = parser.parse_args()
     rgb = read_rgb(PHOTO)
-    precisions = ["fp32"] + (["bf16"] if cpu_has_amx_bf16() else [])
-    with tempfile.TemporaryDirectory() as tmp:
-        checkpoint = Path(args.checkpoint) if args.checkpoint else make_test_checkpoint(Path(tmp) / "synthetic_vit_b.pth")
-        rows = [run_precision(checkpoint, p, args.frames, args.seconds, rgb) for p in precisions]
-    profile = os.environ.get("FASTDDS_DEFAULT_PROFILES_FILE") or os.environ.get("FASTRTPS_DEFAULT_PROFILES_FILE") or "none (Fast DDS defaults)"
-    print(f"machine: {cpu_model()}, {os.cpu_count()} cores; image 1280x720 rgb8, 5 tracked queries, reliable QoS, one DDS domain on one host; Fast DDS profile: {profile}")
-    print(format_table(
-        ["precision", f"latency p50 s ({args.frames} frames)", "p95 s", "max s", f"30 Hz for {args.seconds:.0f} s: sent", "answered", "dropped", "node CPU %", "RSS MiB start / peak / end"],
-        [[r["precision"], f"{r['p50']:.3f}", f"{r['p95']:.3f}", f"{r['max']:.3f}", str(r["sent"]), str(r["answered"]), str(r["dropped"]), f"{r['cpu']:.0f}",
-          f"{r['rss_start']:.0f} / {r['rss_peak']:.0f} / {r['rss_end']:.0f}"] for r in rows],
-    ))
+    everything = output_types()
+    few = {k: everything[k] for k in ("interactions", "markers")}
+    predictor = Predictor.open(args.checkpoint, precision=args.precision)
+    timed_predict(predictor, rgb)  # warm up
+    few_row, few_predict = measure_node(predictor, args.checkpoint, args.precision, args.frames, rgb, "~/interactions + ~/markers subscribed", few)
+    all_row, all_predict = measure_node(predictor, args.checkpoint, args.precision, args.frames, rgb, f"every output subscribed ({len(everything)} topics)", everything, args.seconds)
+    rows = []
+    for row, predicts in ((few_row, few_predict), (all_row, all_predict)):
+        baseline = {"what": "  predict, just before each of those frames", "precision": predictor.precision, **_percentiles(predicts)}
+        rows += [baseline, row | {"overhead": row["p50"] - baseline["p50"]}]
+    profile = os.environ.get("FASTRTPS_DEFAULT_PROFILES_FILE") or os.environ.get("FASTDDS_DEFAULT_PROFILES_FILE") or "none (Fast DDS defaults)"
+    print(f"machine: {cpu_model()}, {os.cpu_count()} cores; checkpoint {args.checkpoint}; image 1280x720 rgb8, {len(POINTS)} tracked queries, "
+          f"reliable QoS, one DDS domain on one host; Fast DDS profile: {profile}; {args.frames} frames each")
+    header = ["", "precision", "p50 s", "p95 s", "max s", "p95 / p50", "p50 - predict p50 s", "node's own inference p50 s", "p50 - own inference p50 s"]
+    table = [[r["what"], str(r["precision"]), f"{r['p50']:.3f}", f"{r['p95']:.3f}", f"{r['max']:.3f}", f"{r['p95'] / r['p50']:.2f}",
+              f"{r['overhead']:+.3f}" if "overhead" in r else "",
+              f"{r['inference_p50']:.3f}" if "inference_p50" in r else "", f"{r['p50'] - r['inference_p50']:+.3f}" if "inference_p50" in r else ""] for r in rows]
+    print(format_table(header, table))
+    stream = all_row
+    if "sent" in stream:
+        print(format_table([f"30 Hz for {args.seconds:.0f} s: sent", "answered", "dropped", "node CPU %", "RSS MiB start / peak / end"],
+                           [[str(stream["sent"]), str(stream["answered"]), str(stream["dropped"]), f"{stream['cpu']:.0f}", str(stream["rss"])]]))
     return 0
 
 

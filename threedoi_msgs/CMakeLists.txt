@@ -1,8 +1,5 @@
 cmake_minimum_required(VERSION 3.16)
-project(threedoi_msgs NONE)
-
-# The generated C/C++ type support needs a compiler; the project itself has no sources.
-enable_language(C CXX)
+project(threedoi_msgs)
 
 find_package(ament_cmake REQUIRED)
 find_package(rosidl_default_generators REQUIRED)
@@ -18,6 +15,7 @@ rosidl_generate_interfaces(${PROJECT_NAME}
   DEPENDENCIES std_msgs geometry_msgs sensor_msgs
 )
 
+# Only does something when built against the PyPI wheels (see the file).
 include(cmake/wheel_include_dirs.cmake)
 threedoi_msgs_fix_wheel_include_dirs()
 

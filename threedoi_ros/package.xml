@@ -15,19 +15,29 @@
   <build_depend>python3-torch</build_depend>
 
   <exec_depend>rclpy</exec_depend>
+  <exec_depend>rcl_interfaces</exec_depend>
+  <exec_depend>builtin_interfaces</exec_depend>
   <exec_depend>sensor_msgs</exec_depend>
   <exec_depend>geometry_msgs</exec_depend>
   <exec_depend>visualization_msgs</exec_depend>
   <exec_depend>std_msgs</exec_depend>
   <exec_depend>diagnostic_msgs</exec_depend>
   <exec_depend>lifecycle_msgs</exec_depend>
+  <exec_depend>threedoi_msgs</exec_depend>
   <exec_depend>ament_index_python</exec_depend>
+  <!-- launch/interaction.launch.py -->
+  <exec_depend>launch</exec_depend>
+  <exec_depend>launch_ros</exec_depend>
   <exec_depend>python3-torch</exec_depend>
   <exec_depend>python3-numpy</exec_depend>
   <exec_depend>python3-opencv</exec_depend>
   <exec_depend>python3-yaml</exec_depend>
-  <!-- safetensors, rosbags and mcap have no rosdep keys: `pip install -r requirements.txt`
-       installs them (with the versions this package is tested with). -->
+  <!-- scoring (COCO polygons) and the bag harness' report plots -->
+  <exec_depend>python3-matplotlib</exec_depend>
+  <exec_depend>python3-pycocotools</exec_depend>
+  <!-- safetensors, rosbags and mcap (checkpoints, the bag harness) have no rosdep keys:
+       `pip install -r requirements.txt` installs them (with the versions this package is tested
+       with); pycocotools too where its key does not resolve. -->
 
   <test_depend>python3-pytest</test_depend>
 

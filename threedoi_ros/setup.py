@@ -53,6 +53,7 @@ setup(
         ("share/ament_index/resource_index/packages", [f"resource/{PACKAGE}"]),
         (f"share/{PACKAGE}", ["package.xml"]),
         (f"share/{PACKAGE}/config", sorted(glob("config/*.yaml") + glob("config/*.xml"))),
+        (f"share/{PACKAGE}/launch", sorted(glob("launch/*.launch.py"))),
         # `threedoi bag demo`'s shipped data (the test photos and their hand-made annotations).
         (f"share/{PACKAGE}/demo", ["test/data/annotations.json"]),
         (f"share/{PACKAGE}/demo/images", sorted(glob("test/data/images/*"))),

@@ -3,7 +3,7 @@
 # Topic names are relative to the node; remap them to your camera, e.g.
 #   -r image:=/camera/color/image_raw -r camera_info:=/camera/color/camera_info
 #   -r depth:=/camera/aligned_depth_to_color/image_raw -r query_point:=/camera/color/image_raw_mouse_left
-interaction_node:
+/**/interaction_node:  # this node in any namespace
   ros__parameters:
     # Model. `threedoi fetch-weights` downloads the authors' checkpoint to this path.
     # 'synthetic:tiny' / 'synthetic:vit_b' name synthetic test weights (meaningless answers).

@@ -386,6 +386,7 @@ class InteractionNode(LifecycleNode):
             max_rotation_rad=float(self._live("motion.max_rotation")),
             max_translation_m=float(self._live("motion.max_translation")),
         )
+        started = time.monotonic()
         try:
             if self._encoded_serial != job.frame.serial:  # a click on an encoded image reuses its embedding
                 self._encoded_serial = None
@@ -399,6 +400,7 @@ class InteractionNode(LifecycleNode):
             else:
                 self._warn("query", exc)
             return
+        self.stats.record_inference(time.monotonic() - started)
         model = {"device": str(predictor.device), "precision": predictor.precision}
         if reply is not None:
             response = QueryInteractions.Response(success=True, message="")
@@ -488,6 +490,7 @@ class InteractionNode(LifecycleNode):
         if worker is None or predictor is None:
             return
         p50, p95 = self.stats.latency_percentiles()
+        i50, i95 = self.stats.inference_percentiles()
         s, c = self.stats, worker.counters
         with self._lock:
             parked = len(self._pending)
@@ -502,6 +505,7 @@ class InteractionNode(LifecycleNode):
             "inference running": "yes" if worker.busy else "no", "outputs subscribed": ", ".join(sorted(self._listeners())) or "none",
             **{f"published {name}": n for name, n in sorted(s.published_counts().items())},
             "latency p50 s": "n/a" if p50 is None else f"{p50:.3f}", "latency p95 s": "n/a" if p95 is None else f"{p95:.3f}",
+            "inference p50 s": "n/a" if i50 is None else f"{i50:.3f}", "inference p95 s": "n/a" if i95 is None else f"{i95:.3f}",
             "device": str(predictor.device), "precision": predictor.precision,
         }
         ok = c.jobs_failed == 0

@@ -13,6 +13,9 @@ from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescri
 from rclpy.node import Node
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 
+# The node's input topics, relative to its namespace (remap them to the camera's).
+INPUT_TOPICS = ("image", "image/compressed", "camera_info", "depth", "query_point", "query_point_stamped", "query_points")
+
 # Each output's switch is publish.<name>; its topic is ~/<name> with "_" read as "/" (e.g.
 # ~/overlay/compressed). An output switched on is still computed and published only while it has
 # subscribers. `depth` also switches ~/depth/camera_info, published beside it.

@@ -28,6 +28,7 @@ class NodeStats:
     bad_messages: int = 0
     published: dict = field(default_factory=dict)  # output name -> messages published
     latencies: deque = field(default_factory=lambda: deque(maxlen=WINDOW))
+    inferences: deque = field(default_factory=lambda: deque(maxlen=WINDOW))  # seconds in the model (encoding, prediction, lifting)
     lock: threading.Lock = field(default_factory=threading.Lock)
 
     def count(self, name: str, n: int = 1) -> None:
@@ -46,10 +47,21 @@ class NodeStats:
         with self.lock:
             self.latencies.append(seconds)
 
-    def latency_percentiles(self) -> tuple[float | None, float | None]:
-        """(p50, p95) seconds over the window, None before the first answer."""
+    def record_inference(self, seconds: float) -> None:
         with self.lock:
-            if not self.latencies:
+            self.inferences.append(seconds)
+
+    def latency_percentiles(self) -> tuple[float | None, float | None]:
+        """(p50, p95) seconds from input to answer over the window, None before the first answer."""
+        return self._percentiles(self.latencies)
+
+    def inference_percentiles(self) -> tuple[float | None, float | None]:
+        """(p50, p95) seconds of the model's own work (encoding if needed, prediction, lifting) per answer."""
+        return self._percentiles(self.inferences)
+
+    def _percentiles(self, window: deque) -> tuple[float | None, float | None]:
+        with self.lock:
+            if not window:
                 return None, None
-            values = np.array(self.latencies)
+            values = np.array(window)
         return float(np.percentile(values, 50)), float(np.percentile(values, 95))

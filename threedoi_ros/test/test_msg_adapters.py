@@ -281,7 +281,7 @@ def test_evaluation_output_round_trips_exactly(answered, tiny_predictor):
 
 
 def test_config_file_lists_every_parameter_with_its_default():
-    tree = yaml.safe_load((REPO / "config" / "interaction_node.yaml").read_text())["interaction_node"]["ros__parameters"]
+    tree = yaml.safe_load((REPO / "config" / "interaction_node.yaml").read_text())["/**/interaction_node"]["ros__parameters"]
 
     def lookup(name: str):
         node = tree

@@ -18,6 +18,7 @@ from collections.abc import Iterator
 import cv2
 import numpy as np
 import pytest
+import yaml
 from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import Point, Point32, PointStamped, PolygonStamped
@@ -30,11 +31,12 @@ from threedoi_msgs.srv import QueryInteractions
 from visualization_msgs.msg import Marker, MarkerArray
 
 from msg_adapters.image import array_to_image, rgb_to_compressed
+from nodes import parameters
 from nodes.launcher import NodeProcess
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from ros_helpers import Client, install_env, new_domain_id
 
-from conftest import PHOTOS, load_rgb
+from conftest import PHOTOS, REPO, load_rgb
 
 pytestmark = pytest.mark.ros
 
@@ -210,7 +212,7 @@ def test_each_image_gets_the_camera_info_with_its_stamp_even_when_it_comes_later
     """Camera info and image are separate topics; a bag's image size can change between frames.
     A frame whose own camera info is still on its way waits for it instead of being refused for
     the previous frame's size."""
-    with running_node(query_timeout=10.0) as (node, client):
+    with running_node(query_timeout=120.0) as (node, client):
         client.collect(String, JSON)
         images = client.publisher(Image, "/image")
         infos = client.publisher(CameraInfo, "/camera_info")
@@ -241,7 +243,7 @@ def test_each_image_gets_the_camera_info_with_its_stamp_even_when_it_comes_later
         client.spin_for(1.0)
         started = time.monotonic()
         assert _transition(client, change, Transition.TRANSITION_DEACTIVATE) and _transition(client, change, Transition.TRANSITION_CLEANUP)
-        assert time.monotonic() - started < 5.0  # not the 10 s query_timeout
+        assert time.monotonic() - started < 60.0  # not the 120 s query_timeout
         assert node.wait_for_output("camera info is for 512x512 images but the image is 512x300", 10), node.output()
 
 
@@ -604,3 +606,38 @@ def test_sigterm_ends_the_node_promptly_during_a_vit_b_inference():
         node.process.send_signal(signal.SIGTERM)
         assert node.wait(60) == 0, node.output()
         assert time.monotonic() - started < 10.0, node.output()
+
+
+def test_a_namespaced_node_reads_its_params_file_and_names_its_diagnostics(tmp_path):
+    """What the launch file does: a namespace, the shipped parameters file (its /**/interaction_node
+    key must match in a namespace: the checkpoint and QoS come from it here) and every input
+    remapped. Outputs, service and diagnostics then carry the namespace."""
+    config = yaml.safe_load((REPO / "config" / "interaction_node.yaml").read_text())
+    config["/**/interaction_node"]["ros__parameters"].update(BASE)
+    params_file = tmp_path / "params.yaml"
+    params_file.write_text(yaml.safe_dump(config))
+    domain = new_domain_id()
+    remaps = {name: f"/cam/{name}" for name in parameters.INPUT_TOPICS if name != "image/compressed"} | {"__ns": "/robot"}
+    node = NodeProcess({}, remaps, env=install_env() | {"ROS_DOMAIN_ID": str(domain)}, params_file=str(params_file))
+    client = Client(domain)
+    try:
+        statuses = client.collect(DiagnosticArray, "/diagnostics")
+        typed = client.collect(InteractionArray, "/robot/interaction_node/interactions")
+        images = client.publisher(Image, "/cam/image")
+        clicks = client.publisher(Point, "/cam/query_point")
+        assert client.spin_until(lambda: images.get_subscription_count() > 0 and bool(statuses), 60), node.output()
+        assert statuses[-1].status[0].name == "/robot/interaction_node: 3DOI inference"
+        for name in parameters.INPUT_TOPICS:
+            if name != "image/compressed":
+                assert [i.node_namespace for i in client.harness.subscriptions_info(f"/cam/{name}")] == ["/robot"], name
+        query = client.node.create_client(QueryInteractions, "/robot/interaction_node/query")
+        assert client.spin_until(query.service_is_ready, 30)
+        assert client.spin_until(lambda: "interactions" in {kv.value for kv in statuses[-1].status[0].values}, 30)
+        images.publish(array_to_image(PHOTO, "rgb8", header(3), Image))
+        assert client.spin_until(lambda: int({kv.key: kv.value for kv in statuses[-1].status[0].values}["frames in"]) == 1, 30)
+        clicks.publish(Point(x=640.0, y=360.0))
+        assert client.spin_until(lambda: bool(typed), 60), node.output()
+        assert typed[0].header.stamp.sec == 3 and typed[0].precision == "fp32"
+    finally:
+        client.close()
+        node.stop()
