@@ -39,7 +39,7 @@ from builtin_interfaces.msg import Time  # noqa: E402
 from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
 from geometry_msgs.msg import Point32, PolygonStamped  # noqa: E402
 from rclpy.qos import QoSProfile, ReliabilityPolicy  # noqa: E402
-from sensor_msgs.msg import CameraInfo, CompressedImage, Image  # noqa: E402
+from sensor_msgs.msg import CompressedImage, Image  # noqa: E402
 from std_msgs.msg import Header, String  # noqa: E402
 from visualization_msgs.msg import MarkerArray  # noqa: E402
 
@@ -47,8 +47,8 @@ from bags.graph import Harness  # noqa: E402
 from msg_adapters.image import array_to_image  # noqa: E402
 from nodes.launcher import NodeProcess, workspace_env  # noqa: E402
 from threedoi_ros.inference.benchmark import cpu_model, format_table  # noqa: E402
-from threedoi_ros.io.images import read_rgb  # noqa: E402
 from threedoi_ros.inference.predictor import Predictor  # noqa: E402
+from threedoi_ros.io.images import read_rgb  # noqa: E402
 
 RELIABLE = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
 PHOTO = REPO / "threedoi_ros" / "test" / "data" / "images" / "AR_0Mi_dDnmF2Y_6_2610_15.jpg"
@@ -57,13 +57,20 @@ DOMAIN = 57
 
 
 def output_types() -> dict[str, type]:
-    """Every output the node offers by default and publishes for every answer (~/depth and its
+    """Every output the node offers by default and publishes for every answer (~/depth/image and its
     camera info need a depth image, which is not sent), by topic name under the node."""
     from threedoi_msgs.msg import InteractionArray
 
     return {
-        "interactions": InteractionArray, "markers": MarkerArray, "interactions/json": String, "masks": Image,
-        "affordance": Image, "affordance/color": Image, "depth/relative": Image, "overlay": Image, "overlay/compressed": CompressedImage,
+        "interactions": InteractionArray,
+        "markers": MarkerArray,
+        "interactions/json": String,
+        "masks": Image,
+        "affordance": Image,
+        "affordance/color": Image,
+        "depth/relative": Image,
+        "overlay": Image,
+        "overlay/compressed": CompressedImage,
     }
 
 
@@ -79,7 +86,9 @@ class Probe:
         self.arrivals: dict[int, dict[str, float]] = {}
         self.diagnostics: list[DiagnosticArray] = []
         for name, kind in outputs.items():
-            self.node.create_subscription(kind, f"/interaction_node/{name}", lambda m, n=name: self._arrived(n, m), RELIABLE)
+            self.node.create_subscription(
+                kind, f"/interaction_node/{name}", lambda m, n=name: self._arrived(n, m), RELIABLE
+            )
         self.node.create_subscription(DiagnosticArray, "/diagnostics", self.diagnostics.append, 10)
 
     def _arrived(self, name: str, msg) -> None:
@@ -95,7 +104,9 @@ class Probe:
         """The node subscribes to the inputs and reports every one of our subscriptions."""
         listed = set(self.values().get("outputs subscribed", "").split(", "))
         wanted = {n.replace("/", "_") for n in self.outputs}
-        return self.images.get_subscription_count() > 0 and self.queries.get_subscription_count() > 0 and wanted <= listed
+        return (
+            self.images.get_subscription_count() > 0 and self.queries.get_subscription_count() > 0 and wanted <= listed
+        )
 
     def complete(self, sec: int) -> bool:
         return len(self.arrivals.get(sec, {})) == len(self.outputs)
@@ -130,12 +141,29 @@ def timed_predict(predictor: Predictor, rgb: np.ndarray) -> float:
     return time.perf_counter() - start
 
 
-def measure_node(predictor: Predictor, checkpoint: str, precision: str, frames: int, rgb: np.ndarray, label: str, outputs: dict[str, type],
-                 seconds: float = 0.0) -> tuple[dict[str, object], list[float]]:
+def measure_node(
+    predictor: Predictor,
+    checkpoint: str,
+    precision: str,
+    frames: int,
+    rgb: np.ndarray,
+    label: str,
+    outputs: dict[str, type],
+    seconds: float = 0.0,
+) -> tuple[dict[str, object], list[float]]:
     """The node's click-to-answer over `frames` frames (after one to warm up), and predict's time
     measured in this process just before each of them (the node idle meanwhile)."""
     env = workspace_env(REPO / "install") | {"ROS_DOMAIN_ID": str(DOMAIN)}
-    node = NodeProcess({"checkpoint": checkpoint, "precision": precision, "image_reliability": "reliable", "tracking": True, "diagnostics_period": 0.5}, env=env)
+    node = NodeProcess(
+        {
+            "checkpoint": checkpoint,
+            "precision": precision,
+            "image_reliability": "reliable",
+            "tracking": True,
+            "diagnostics_period": 0.5,
+        },
+        env=env,
+    )
     probe = Probe(outputs)
     spin_until = probe.harness.spin_until
     try:
@@ -156,10 +184,16 @@ def measure_node(predictor: Predictor, checkpoint: str, precision: str, frames: 
             if i:
                 latencies.append(max(probe.arrivals[sec].values()) - start)
                 predicts.append(alone)
-        if not spin_until(lambda: probe.values().get("frames processed") == str(frames + 1), 30):  # diagnostics after the last frame
+        if not spin_until(
+            lambda: probe.values().get("frames processed") == str(frames + 1), 30
+        ):  # diagnostics after the last frame
             raise RuntimeError(f"the node's diagnostics never counted {frames + 1} frames: {probe.values()}")
-        row: dict[str, object] = {"what": f"node, {label}", "precision": probe.values().get("precision", precision), **_percentiles(latencies),
-                                  "inference_p50": float(probe.values()["inference p50 s"])}
+        row: dict[str, object] = {
+            "what": f"node, {label}",
+            "precision": probe.values().get("precision", precision),
+            **_percentiles(latencies),
+            "inference_p50": float(probe.values()["inference p50 s"]),
+        }
         if seconds > 0:
             row.update(_stream(probe, node, rgb, seconds))
         return row, predicts
@@ -186,40 +220,117 @@ def _stream(probe: Probe, node: NodeProcess, rgb: np.ndarray, seconds: float) ->
     cpu = _cpu_seconds(node.pid) - cpu_start
     probe.harness.spin_for(3.0)
     answered = sum(1 for s in probe.arrivals if s > 10_000 and probe.complete(s))
-    return {"sent": sent, "answered": answered, "dropped": probe.values().get("frames dropped", "?"), "cpu": 100 * cpu / wall,
-            "rss": f"{rss_start:.0f} / {rss_peak:.0f} / {_rss_mib(node.pid):.0f}"}
+    return {
+        "sent": sent,
+        "answered": answered,
+        "dropped": probe.values().get("frames dropped", "?"),
+        "cpu": 100 * cpu / wall,
+        "rss": f"{rss_start:.0f} / {rss_peak:.0f} / {_rss_mib(node.pid):.0f}",
+    }
 
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--checkpoint", default="synthetic:vit_b", help="checkpoint spec for both (default: synthetic ViT-B weights; same cost as the released ones)")
-    parser.add_argument("--precision", default="auto", help="the node's precision parameter, used for predict too (default auto)")
+    parser.add_argument(
+        "--checkpoint",
+        default="synthetic:vit_b",
+        help="checkpoint spec for both (default: synthetic ViT-B weights; same cost as the released ones)",
+    )
+    parser.add_argument(
+        "--precision", default="auto", help="the node's precision parameter, used for predict too (default auto)"
+    )
     parser.add_argument("--frames", type=int, default=10)
-    parser.add_argument("--seconds", type=float, default=0.0, help="also a 30 Hz stream for this long with every output subscribed (default: none)")
+    parser.add_argument(
+        "--seconds",
+        type=float,
+        default=0.0,
+        help="also a 30 Hz stream for this long with every output subscribed (default: none)",
+    )
     args = parser.parse_args()
     rgb = read_rgb(PHOTO)
     everything = output_types()
     few = {k: everything[k] for k in ("interactions", "markers")}
     predictor = Predictor.open(args.checkpoint, precision=args.precision)
     timed_predict(predictor, rgb)  # warm up
-    few_row, few_predict = measure_node(predictor, args.checkpoint, args.precision, args.frames, rgb, "~/interactions + ~/markers subscribed", few)
-    all_row, all_predict = measure_node(predictor, args.checkpoint, args.precision, args.frames, rgb, f"every output subscribed ({len(everything)} topics)", everything, args.seconds)
+    few_row, few_predict = measure_node(
+        predictor, args.checkpoint, args.precision, args.frames, rgb, "~/interactions + ~/markers subscribed", few
+    )
+    all_row, all_predict = measure_node(
+        predictor,
+        args.checkpoint,
+        args.precision,
+        args.frames,
+        rgb,
+        f"every output subscribed ({len(everything)} topics)",
+        everything,
+        args.seconds,
+    )
     rows = []
     for row, predicts in ((few_row, few_predict), (all_row, all_predict)):
-        baseline = {"what": "  predict, just before each of those frames", "precision": predictor.precision, **_percentiles(predicts)}
+        baseline = {
+            "what": "  predict, just before each of those frames",
+            "precision": predictor.precision,
+            **_percentiles(predicts),
+        }
         rows += [baseline, row | {"overhead": row["p50"] - baseline["p50"]}]
-    profile = os.environ.get("FASTRTPS_DEFAULT_PROFILES_FILE") or os.environ.get("FASTDDS_DEFAULT_PROFILES_FILE") or "none (Fast DDS defaults)"
-    print(f"machine: {cpu_model()}, {os.cpu_count()} cores; checkpoint {args.checkpoint}; image 1280x720 rgb8, {len(POINTS)} tracked queries, "
-          f"reliable QoS, one DDS domain on one host; Fast DDS profile: {profile}; {args.frames} frames each")
-    header = ["", "precision", "p50 s", "p95 s", "max s", "p95 / p50", "p50 - predict p50 s", "node's own inference p50 s", "p50 - own inference p50 s"]
-    table = [[r["what"], str(r["precision"]), f"{r['p50']:.3f}", f"{r['p95']:.3f}", f"{r['max']:.3f}", f"{r['p95'] / r['p50']:.2f}",
-              f"{r['overhead']:+.3f}" if "overhead" in r else "",
-              f"{r['inference_p50']:.3f}" if "inference_p50" in r else "", f"{r['p50'] - r['inference_p50']:+.3f}" if "inference_p50" in r else ""] for r in rows]
+    profile = (
+        os.environ.get("FASTRTPS_DEFAULT_PROFILES_FILE")
+        or os.environ.get("FASTDDS_DEFAULT_PROFILES_FILE")
+        or "none (Fast DDS defaults)"
+    )
+    print(
+        f"machine: {cpu_model()}, {os.cpu_count()} cores; checkpoint {args.checkpoint}; image 1280x720 rgb8, "
+        f"{len(POINTS)} tracked queries, "
+        f"reliable QoS, one DDS domain on one host; Fast DDS profile: {profile}; {args.frames} frames each"
+    )
+    header = [
+        "",
+        "precision",
+        "p50 s",
+        "p95 s",
+        "max s",
+        "p95 / p50",
+        "p50 - predict p50 s",
+        "node's own inference p50 s",
+        "p50 - own inference p50 s",
+    ]
+    table = [
+        [
+            r["what"],
+            str(r["precision"]),
+            f"{r['p50']:.3f}",
+            f"{r['p95']:.3f}",
+            f"{r['max']:.3f}",
+            f"{r['p95'] / r['p50']:.2f}",
+            f"{r['overhead']:+.3f}" if "overhead" in r else "",
+            f"{r['inference_p50']:.3f}" if "inference_p50" in r else "",
+            f"{r['p50'] - r['inference_p50']:+.3f}" if "inference_p50" in r else "",
+        ]
+        for r in rows
+    ]
     print(format_table(header, table))
     stream = all_row
     if "sent" in stream:
-        print(format_table([f"30 Hz for {args.seconds:.0f} s: sent", "answered", "dropped", "node CPU %", "RSS MiB start / peak / end"],
-                           [[str(stream["sent"]), str(stream["answered"]), str(stream["dropped"]), f"{stream['cpu']:.0f}", str(stream["rss"])]]))
+        print(
+            format_table(
+                [
+                    f"30 Hz for {args.seconds:.0f} s: sent",
+                    "answered",
+                    "dropped",
+                    "node CPU %",
+                    "RSS MiB start / peak / end",
+                ],
+                [
+                    [
+                        str(stream["sent"]),
+                        str(stream["answered"]),
+                        str(stream["dropped"]),
+                        f"{stream['cpu']:.0f}",
+                        str(stream["rss"]),
+                    ]
+                ],
+            )
+        )
     return 0
 
 

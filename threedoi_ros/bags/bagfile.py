@@ -90,7 +90,9 @@ class BagWriter:
         self.counts: dict[str, int] = {}
 
     def add_topic(self, topic: str, msgtype: str, qos: Sequence[Qos]) -> None:
-        self._connections[topic] = self._writer.add_connection(topic, msgtype, typestore=typestore(), offered_qos_profiles=list(qos))
+        self._connections[topic] = self._writer.add_connection(
+            topic, msgtype, typestore=typestore(), offered_qos_profiles=list(qos)
+        )
         self.counts[topic] = 0
 
     def write(self, topic: str, log_time_ns: int, message: Any) -> None:
@@ -161,8 +163,11 @@ class BagMessage:
     data: bytes  # CDR
 
 
-# What rosbags (and the storage below it) raise for a damaged file.
-_READ_ERRORS = (AnyReaderError, ReaderError, OSError, ValueError, KeyError, IndexError, struct.error, EOFError)
+# What rosbags (and the storage below it) raise for a damaged file; TypeError: its MCAP reader's
+# ord() of an empty read where a file ends right after the magic.
+_READ_ERRORS = (
+    AnyReaderError, ReaderError, OSError, ValueError, KeyError, IndexError, TypeError, struct.error, EOFError,
+)  # fmt: skip
 
 
 class BagReader:
@@ -174,7 +179,10 @@ class BagReader:
         self.topics: dict[str, TopicInfo] = {}
         for conn in reader.connections:
             if conn.topic in self.topics:
-                raise BagError(f"{path}: topic {conn.topic} is listed twice (several types or QoS); the harness needs one connection per topic")
+                raise BagError(
+                    f"{path}: topic {conn.topic} is listed twice (several types or QoS); the harness needs one "
+                    "connection per topic"
+                )
             self.topics[conn.topic] = TopicInfo(conn.msgtype, conn.msgcount, tuple(conn.ext.offered_qos_profiles))
 
     def messages(self, topics: Iterable[str] | None = None) -> Iterator[BagMessage]:
@@ -186,13 +194,18 @@ class BagReader:
             for conn, log_time, data in self._reader.messages(connections=connections):
                 yield BagMessage(conn.topic, conn.msgtype, log_time, bytes(data))
         except _READ_ERRORS as exc:
-            raise BagError(f"{self.path}: cannot read its messages, the bag is truncated or corrupt ({_reason(exc)})") from None
+            raise BagError(
+                f"{self.path}: cannot read its messages, the bag is truncated or corrupt ({_reason(exc)})"
+            ) from None
 
     def decode(self, message: BagMessage) -> Any:
         try:
             return self._reader.deserialize(message.data, message.msgtype)
         except _READ_ERRORS as exc:
-            raise BagError(f"{self.path}: a {message.msgtype} message on {message.topic} at {message.log_time_ns} ns cannot be decoded ({_reason(exc)})") from None
+            raise BagError(
+                f"{self.path}: a {message.msgtype} message on {message.topic} at {message.log_time_ns} ns cannot be "
+                f"decoded ({_reason(exc)})"
+            ) from None
 
 
 def _reason(exc: BaseException) -> str:

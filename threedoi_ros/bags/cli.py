@@ -49,7 +49,11 @@ def _packed(result: PackResult) -> int:
     for line in result.skipped:
         _warn(f"left out {line}")
     topics = ", ".join(f"{t} ({n})" for t, n in result.counts.items())
-    _say(f"wrote {result.path}: {result.frames} frames" + (f", {len(result.skipped)} left out" if result.skipped else "") + f"; topics {topics}")
+    _say(
+        f"wrote {result.path}: {result.frames} frames"
+        + (f", {len(result.skipped)} left out" if result.skipped else "")
+        + f"; topics {topics}"
+    )
     return 0
 
 
@@ -66,7 +70,9 @@ def run_pack(args: argparse.Namespace) -> int:
 
     split = load_split(args.root, args.dataset, args.split, skip_bad=True, depth_root=args.depth_root)
     try:
-        return _packed(pack_split(split, args.out, compressed=args.compressed, skip_bad=args.skip_bad, interval_s=args.interval))
+        return _packed(
+            pack_split(split, args.out, compressed=args.compressed, skip_bad=args.skip_bad, interval_s=args.interval)
+        )
     except PackRefused as exc:
         raise _refused(exc) from None
 
@@ -76,7 +82,15 @@ def run_pack_images(args: argparse.Namespace) -> int:
 
     intrinsics = Intrinsics.from_yaml(args.camera_info) if args.camera_info else None
     try:
-        result = pack_images(args.folder, args.point, args.out, intrinsics=intrinsics, compressed=args.compressed, skip_bad=args.skip_bad, interval_s=args.interval)
+        result = pack_images(
+            args.folder,
+            args.point,
+            args.out,
+            intrinsics=intrinsics,
+            compressed=args.compressed,
+            skip_bad=args.skip_bad,
+            interval_s=args.interval,
+        )
     except PackRefused as exc:
         raise _refused(exc) from None
     return _packed(result)
@@ -92,15 +106,20 @@ def _finish(outcome: EvalOutcome) -> int:
     frames = outcome.replay.frames
     answered = [f.latency_s for f in frames if f.latency_s is not None]
     latency = LatencySummary.from_samples(answered, len(frames) - len(answered))
-    _say(f"replayed {latency.frames} frames: {latency.frames - latency.misses} answered, {latency.misses} missed; "
-         f"latency p50 {_ms(latency.p50_s)}, p95 {_ms(latency.p95_s)}, max {_ms(latency.max_s)}")
+    _say(
+        f"replayed {latency.frames} frames: {latency.frames - latency.misses} answered, {latency.misses} missed; "
+        f"latency p50 {_ms(latency.p50_s)}, p95 {_ms(latency.p95_s)}, max {_ms(latency.max_s)}"
+    )
     _say(f"recording: {outcome.recording}")
     if outcome.report is None:
         _say("the bag has no ground truth: nothing scored")
     else:
         _say(f"report: {outcome.report.directory / 'report.md'}" + ("" if outcome.report.complete else " (INCOMPLETE)"))
     if outcome.faults:
-        raise CommandError(f"the run is INCOMPLETE: {outcome.faults[0]}" + (f" (and {len(outcome.faults) - 1} more problems, see the report)" if len(outcome.faults) > 1 else ""))
+        raise CommandError(
+            f"the run is INCOMPLETE: {outcome.faults[0]}"
+            + (f" (and {len(outcome.faults) - 1} more problems, see the report)" if len(outcome.faults) > 1 else "")
+        )
     return 0
 
 
@@ -122,17 +141,34 @@ def run_eval(args: argparse.Namespace) -> int:
         record=args.record,
     )
     command = command_line(
-        "eval", args.bag, checkpoint=args.checkpoint, out=args.out, attach=args.attach, node=args.node if args.attach else None,
-        rate=args.rate, limit=args.limit, timeout=args.timeout, startup_timeout=args.startup_timeout, precision=None if args.attach else args.precision,
-        device=None if args.attach else args.device, threads=None if args.attach else args.threads, record=args.record, protocol=args.protocol,
+        "eval",
+        args.bag,
+        checkpoint=args.checkpoint,
+        out=args.out,
+        attach=args.attach,
+        node=args.node if args.attach else None,
+        rate=args.rate,
+        limit=args.limit,
+        timeout=args.timeout,
+        startup_timeout=args.startup_timeout,
+        precision=None if args.attach else args.precision,
+        device=None if args.attach else args.device,
+        threads=None if args.attach else args.threads,
+        record=args.record,
+        protocol=args.protocol,
     )
     return _finish(evaluate(options, command))
 
 
 def run_score(args: argparse.Namespace) -> int:
     command = command_line("score", args.recording, args.ground_truth, out=args.out, protocol=args.protocol)
-    files, scored = score_only(Path(args.recording), Path(args.ground_truth), Path(args.out), protocol=args.protocol, command=command)
-    _say(f"scored {scored.scored} of {scored.frames} frames; report: {files.directory / 'report.md'}" + ("" if files.complete else " (INCOMPLETE)"))
+    files, scored = score_only(
+        Path(args.recording), Path(args.ground_truth), Path(args.out), protocol=args.protocol, command=command
+    )
+    _say(
+        f"scored {scored.scored} of {scored.frames} frames; report: {files.directory / 'report.md'}"
+        + ("" if files.complete else " (INCOMPLETE)")
+    )
     if scored.problems:
         raise CommandError(f"the scores are INCOMPLETE: {scored.problems[0]}")
     return 0
@@ -140,13 +176,35 @@ def run_score(args: argparse.Namespace) -> int:
 
 def run_demo_command(args: argparse.Namespace) -> int:
     data = Path(args.data) if args.data else None
-    command = command_line("demo", checkpoint=args.checkpoint, out=args.out, dataset=args.dataset, data=args.data, precision=args.precision, timeout=args.timeout)
-    packed, outcome = run_demo(args.checkpoint, Path(args.out), command=command, dataset=args.dataset, data=data, precision=args.precision, timeout_s=args.timeout)
+    command = command_line(
+        "demo",
+        checkpoint=args.checkpoint,
+        out=args.out,
+        dataset=args.dataset,
+        data=args.data,
+        precision=args.precision,
+        timeout=args.timeout,
+    )
+    packed, outcome = run_demo(
+        args.checkpoint,
+        Path(args.out),
+        command=command,
+        dataset=args.dataset,
+        data=data,
+        precision=args.precision,
+        timeout_s=args.timeout,
+    )
     _packed(packed)
     return _finish(outcome)
 
 
-COMMANDS = {"pack": run_pack, "pack-images": run_pack_images, "eval": run_eval, "score": run_score, "demo": run_demo_command}
+COMMANDS = {
+    "pack": run_pack,
+    "pack-images": run_pack_images,
+    "eval": run_eval,
+    "score": run_score,
+    "demo": run_demo_command,
+}
 
 
 def _terminated(signum: int, frame: object) -> None:

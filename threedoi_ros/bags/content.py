@@ -46,7 +46,12 @@ def compressed_image(data: bytes, fmt: str, hdr: object) -> object:
 def depth_image(metres: np.ndarray, hdr: object) -> object:
     """32FC1 metres; invalid pixels (negative in the authors' data) become NaN, as ROS depth images mark them."""
     depth = np.asarray(metres, dtype=np.float32)
-    return array_to_image(np.where(depth > 0, depth, np.float32(np.nan)).astype(np.float32), "32FC1", hdr, message_class("sensor_msgs/msg/Image"))
+    return array_to_image(
+        np.where(depth > 0, depth, np.float32(np.nan)).astype(np.float32),
+        "32FC1",
+        hdr,
+        message_class("sensor_msgs/msg/Image"),
+    )
 
 
 def camera_info(intrinsics: Intrinsics, hdr: object) -> object:
@@ -72,7 +77,9 @@ def camera_info(intrinsics: Intrinsics, hdr: object) -> object:
 def query_points(points: Sequence[tuple[float, float]], hdr: object) -> object:
     """PolygonStamped whose vertices are the query pixels, in order (what the node's query_points takes)."""
     point = message_class("geometry_msgs/msg/Point32")
-    polygon = message_class("geometry_msgs/msg/Polygon")(points=[point(x=float(x), y=float(y), z=0.0) for x, y in points])
+    polygon = message_class("geometry_msgs/msg/Polygon")(
+        points=[point(x=float(x), y=float(y), z=0.0) for x, y in points]
+    )
     return message_class("geometry_msgs/msg/PolygonStamped")(header=hdr, polygon=polygon)
 
 
@@ -152,7 +159,11 @@ def parse_frame_truth(text: str) -> FrameTruth:
     raw_points = _field(doc, "query_points", list)
     points = []
     for p in raw_points:
-        if not isinstance(p, list) or len(p) != 2 or not all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in p):
+        if (
+            not isinstance(p, list)
+            or len(p) != 2
+            or not all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in p)
+        ):
             raise ValueError(f"query_points: expected [x, y] pixels, got {p!r}")
         points.append((float(p[0]), float(p[1])))
     if len(points) != len(annotation.instances):
@@ -183,15 +194,17 @@ class BagDescription:
     ground_truth: bool
 
     def to_json(self) -> str:
-        return json.dumps({
-            "schema": BAG_SCHEMA,
-            "version": VERSION,
-            "dataset": self.dataset,
-            "split": self.split,
-            "frames": self.frames,
-            "skipped": list(self.skipped),
-            "ground_truth": self.ground_truth,
-        })
+        return json.dumps(
+            {
+                "schema": BAG_SCHEMA,
+                "version": VERSION,
+                "dataset": self.dataset,
+                "split": self.split,
+                "frames": self.frames,
+                "skipped": list(self.skipped),
+                "ground_truth": self.ground_truth,
+            }
+        )
 
 
 def parse_description(text: str) -> BagDescription:
@@ -202,4 +215,6 @@ def parse_description(text: str) -> BagDescription:
     dataset, split = doc.get("dataset"), doc.get("split")
     if not all(v is None or isinstance(v, str) for v in (dataset, split)):
         raise ValueError("dataset and split: expected names or null")
-    return BagDescription(dataset, split, int(_field(doc, "frames", int)), tuple(skipped), bool(_field(doc, "ground_truth", bool)))
+    return BagDescription(
+        dataset, split, int(_field(doc, "frames", int)), tuple(skipped), bool(_field(doc, "ground_truth", bool))
+    )

@@ -47,7 +47,9 @@ def run_demo(
     data = data or default_data()
     annotations, photos = data / "annotations.json", data / "images"
     if not annotations.is_file() or not photos.is_dir():
-        raise ValueError(f"demo data: {data} has no annotations.json and images/ (the repository's test/data); pass --data")
+        raise ValueError(
+            f"demo data: {data} has no annotations.json and images/ (the repository's test/data); pass --data"
+        )
     if dataset not in DATASETS:
         raise ValueError(f"dataset: expected one of {', '.join(DATASETS)}, got {dataset!r}")
     with tempfile.TemporaryDirectory(prefix="threedoi_demo_") as root:
@@ -55,5 +57,7 @@ def run_demo(
         if (dataset, "test") not in written:
             raise ValueError(f"demo data: {annotations} has no {dataset}/test split")
         packed = pack_split(load_split(root, dataset, "test"), out / "bag", replace=True)
-    options = EvalOptions(bag=packed.path, out=out / "results", checkpoint=checkpoint, precision=precision, timeout_s=timeout_s)
+    options = EvalOptions(
+        bag=packed.path, out=out / "results", checkpoint=checkpoint, precision=precision, timeout_s=timeout_s
+    )
     return packed, evaluate(options, command, env)

@@ -16,8 +16,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from threedoi_ros import __version__
-from threedoi_ros.io.files import sha256_file
 from threedoi_ros.evaluation.report import ReportFiles, write_report
+from threedoi_ros.io.files import sha256_file
 
 from . import content, target, topics
 from .bagfile import bag_qos, create_bag
@@ -66,7 +66,10 @@ class EvalOutcome:
         if self.scored is not None:
             faults += self.scored.problems
         elif any(f.latency_s is None for f in self.replay.frames):
-            faults.append(f"{sum(f.latency_s is None for f in self.replay.frames)} of {len(self.replay.frames)} frames got no answer")
+            faults.append(
+                f"{sum(f.latency_s is None for f in self.replay.frames)} of {len(self.replay.frames)} frames got no "
+                "answer"
+            )
         return tuple(faults)
 
 
@@ -103,12 +106,17 @@ def check_checkpoint(spec: str | None, attach: bool) -> None:
     if attach:
         return
     if spec is None:
-        raise ValueError("checkpoint: give --checkpoint PATH (or synthetic:tiny for the synthetic test weights), or --attach to a running node")
+        raise ValueError(
+            "checkpoint: give --checkpoint PATH (or synthetic:tiny for the synthetic test weights), or --attach to a "
+            "running node"
+        )
     if not spec.startswith(SYNTHETIC) and not Path(spec).expanduser().is_file():
         raise ValueError(f"checkpoint: {spec} is not a file (`threedoi fetch-weights` downloads the released one)")
 
 
-def record_replay(options: EvalOptions, inputs: InputBag, env: Mapping[str, str]) -> tuple[ReplayLog, dict[str, str], tuple[str, ...], list[str]]:
+def record_replay(
+    options: EvalOptions, inputs: InputBag, env: Mapping[str, str]
+) -> tuple[ReplayLog, dict[str, str], tuple[str, ...], list[str]]:
     """Replay `inputs` through the node while recording its outputs into OUT/recording.
 
     Returns the replay log, what is known of the node (for the report), warnings, and when frames
@@ -127,7 +135,11 @@ def record_replay(options: EvalOptions, inputs: InputBag, env: Mapping[str, str]
     warnings: list[str] = []
     with Harness() as harness:
         publishers = {t: harness.publisher(t, topics.TYPES[t], topics.PLAYBACK_QOS) for t in inputs.played}
-        node = target.attach(harness, options.node, options.startup_timeout_s) if options.attach else target.start(harness, settings, dict(env))
+        node = (
+            target.attach(harness, options.node, options.startup_timeout_s)
+            if options.attach
+            else target.start(harness, settings, dict(env))
+        )
         try:
             outputs = target.outputs(harness, node, options.startup_timeout_s)
             if options.record == "evaluation":
@@ -137,10 +149,26 @@ def record_replay(options: EvalOptions, inputs: InputBag, env: Mapping[str, str]
                 recorder.record(outputs)
                 target.wait_ready(harness, node, publishers, recorder.matched, options.startup_timeout_s)
                 about = _about(harness, node, None if options.attach else settings)
-                log = replay(inputs, harness, publishers, recorder.answers, node.failure, rate=options.rate, limit=options.limit, timeout_s=options.timeout_s)
+                log = replay(
+                    inputs,
+                    harness,
+                    publishers,
+                    recorder.answers,
+                    node.failure,
+                    rate=options.rate,
+                    limit=options.limit,
+                    timeout_s=options.timeout_s,
+                )
                 if not recorder.settle(SETTLE_S):
-                    warnings.append(f"some outputs of the last frames had not arrived {SETTLE_S:g} s after their answers; the recording lacks them")
-                notes = [f"the node said: {line}" for line in _node_complaints(node)] if any(f.latency_s is None for f in log.frames) else []
+                    warnings.append(
+                        f"some outputs of the last frames had not arrived {SETTLE_S:g} s after their answers; the "
+                        "recording lacks them"
+                    )
+                notes = (
+                    [f"the node said: {line}" for line in _node_complaints(node)]
+                    if any(f.latency_s is None for f in log.frames)
+                    else []
+                )
                 bag.add_topic(topics.REPLAY_LOG, topics.TYPES[topics.REPLAY_LOG], [bag_qos(topics.PLAYBACK_QOS)])
                 for entry in log.frames:
                     bag.write(topics.REPLAY_LOG, recorder.log_time_ns(), content.string(entry.to_json()))
@@ -160,10 +188,24 @@ def _about(harness: Harness, node: target.Target, settings: target.NodeSettings 
     if settings is None:
         model = harness.parameters_of(node.name, ["checkpoint", "precision", "device"])
         return {"node": f"{node.name} (attached)", **{f"node {k}": str(v) for k, v in model.items()}}
-    return {"node": f"{node.name} (started by the harness)", "checkpoint": describe_checkpoint(settings.checkpoint), "precision": settings.precision, "device": settings.device}
+    return {
+        "node": f"{node.name} (started by the harness)",
+        "checkpoint": describe_checkpoint(settings.checkpoint),
+        "precision": settings.precision,
+        "device": settings.device,
+    }
 
 
-def report(out: Path, inputs: InputBag, scored: ScoredRun, *, protocol: str, command: Sequence[str] | str, versions: Mapping[str, str], problems: Sequence[str] = ()) -> ReportFiles:
+def report(
+    out: Path,
+    inputs: InputBag,
+    scored: ScoredRun,
+    *,
+    protocol: str,
+    command: Sequence[str] | str,
+    versions: Mapping[str, str],
+    problems: Sequence[str] = (),
+) -> ReportFiles:
     scorer = scored.scorer
     return write_report(
         out,
@@ -196,13 +238,29 @@ def evaluate(options: EvalOptions, command: Sequence[str] | str, env: Mapping[st
     if not inputs.ground_truth:
         return EvalOutcome(recording, log, None, None, warnings)
     scored = score_recording(recording, inputs)
-    provenance = versions({**about, "input bag": f"{inputs.path} ({len(inputs.frames)} frames, {inputs.image_topic})", "recording": f"{RECORDING}/ (rosbag2 MCAP)"})
+    provenance = versions(
+        {
+            **about,
+            "input bag": f"{inputs.path} ({len(inputs.frames)} frames, {inputs.image_topic})",
+            "recording": f"{RECORDING}/ (rosbag2 MCAP)",
+        }
+    )
     stopped = [] if log.stopped is None else [f"the replay stopped: {log.stopped}"]
-    files = report(options.out, inputs, scored, protocol=options.protocol, command=command, versions=provenance, problems=stopped + notes)
+    files = report(
+        options.out,
+        inputs,
+        scored,
+        protocol=options.protocol,
+        command=command,
+        versions=provenance,
+        problems=stopped + notes,
+    )
     return EvalOutcome(recording, log, files, scored, warnings)
 
 
-def score_only(recording: Path, ground_truth: Path, out: Path, *, protocol: str, command: Sequence[str] | str) -> tuple[ReportFiles, ScoredRun]:
+def score_only(
+    recording: Path, ground_truth: Path, out: Path, *, protocol: str, command: Sequence[str] | str
+) -> tuple[ReportFiles, ScoredRun]:
     """`bag score`: an existing recording against the bag it answered, without replaying."""
     if out.exists() and not out.is_dir():
         raise ValueError(f"{out}: exists and is not a folder")

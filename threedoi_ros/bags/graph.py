@@ -67,7 +67,7 @@ def offered_qos(profile: QoSProfile) -> Qos:
 
 
 def split_name(full_name: str) -> tuple[str, str]:
-    """"/ns/node" -> ("node", "/ns")."""
+    """ "/ns/node" -> ("node", "/ns")."""
     namespace, _, name = full_name.rstrip("/").rpartition("/")
     return name, namespace or "/"
 

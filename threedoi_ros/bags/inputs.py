@@ -74,9 +74,15 @@ def _check_topics(bag: BagReader) -> tuple[str, bool]:
     images = [t for t in (topics.IMAGE, topics.COMPRESSED_IMAGE) if t in bag.topics]
     if len(images) != 1:
         what = "both" if images else "neither"
-        raise BagError(f"{bag.path}: has {what} of the image topics {topics.IMAGE} and {topics.COMPRESSED_IMAGE}; expected exactly one")
+        raise BagError(
+            f"{bag.path}: has {what} of the image topics {topics.IMAGE} and {topics.COMPRESSED_IMAGE}; expected "
+            "exactly one"
+        )
     if topics.QUERY_POINTS not in bag.topics:
-        raise BagError(f"{bag.path}: missing topic {topics.QUERY_POINTS} ({topics.TYPES[topics.QUERY_POINTS]}): the questions to ask the node")
+        raise BagError(
+            f"{bag.path}: missing topic {topics.QUERY_POINTS} ({topics.TYPES[topics.QUERY_POINTS]}): the questions "
+            "to ask the node"
+        )
     return images[0], topics.GROUND_TRUTH in bag.topics
 
 
@@ -109,7 +115,12 @@ class _Frames:
             elif topic == self.image_topic:
                 self._put(self.images, stamp_key(msg.header.stamp), log_time_ns, "image")
             elif topic == topics.QUERY_POINTS:
-                self._put(self.points, stamp_key(msg.header.stamp), tuple((float(p.x), float(p.y)) for p in msg.polygon.points), "query point")
+                self._put(
+                    self.points,
+                    stamp_key(msg.header.stamp),
+                    tuple((float(p.x), float(p.y)) for p in msg.polygon.points),
+                    "query point",
+                )
             elif topic == topics.DEPTH_GROUND_TRUTH:
                 self._put(self.depths, stamp_key(msg.header.stamp), log_time_ns, "depth ground truth")
         except BagError:
@@ -119,7 +130,11 @@ class _Frames:
 
     def frames(self, with_truth: bool) -> tuple[InputFrame, ...]:
         path = self.path
-        for what, table in (("query points", self.points), ("depth ground truth", self.depths), ("ground truth", self.truths)):
+        for what, table in (
+            ("query points", self.points),
+            ("depth ground truth", self.depths),
+            ("ground truth", self.truths),
+        ):
             for stamp in table:
                 if stamp not in self.images:
                     raise BagError(f"{path}: {what} at stamp {stamp_text(stamp)} has no image with that stamp")
@@ -133,11 +148,17 @@ class _Frames:
                 raise BagError(f"{path}: the image at stamp {stamp_text(stamp)} has no ground truth")
             if truth is not None:
                 if len(points) != len(truth.annotation.instances):
-                    raise BagError(f"{path}: {truth.name}: {len(points)} query points for {len(truth.annotation.instances)} annotated instances")
+                    raise BagError(
+                        f"{path}: {truth.name}: {len(points)} query points for {len(truth.annotation.instances)} "
+                        "annotated instances"
+                    )
                 if not np.allclose(np.array(points), np.array(truth.query_points), atol=1e-3, rtol=0):
                     raise BagError(f"{path}: {truth.name}: the query points differ from those its ground truth lists")
                 if truth.depth and stamp not in self.depths:
-                    raise BagError(f"{path}: {truth.name}: its ground truth says it has metric depth, but no depth image has its stamp")
+                    raise BagError(
+                        f"{path}: {truth.name}: its ground truth says it has metric depth, but no depth image has "
+                        "its stamp"
+                    )
             frames.append(InputFrame(index, stamp, points, truth, stamp in self.depths))
         if not frames:
             raise BagError(f"{path}: holds no images")
@@ -149,15 +170,30 @@ def read_input_bag(path: str | os.PathLike) -> InputBag:
     with open_bag(path) as bag:
         image_topic, with_truth = _check_topics(bag)
         collected = _Frames(bag.path, image_topic)
-        wanted = [t for t in (image_topic, topics.QUERY_POINTS, topics.GROUND_TRUTH, topics.DEPTH_GROUND_TRUTH, topics.DESCRIPTION) if t in bag.topics]
+        wanted = [
+            t
+            for t in (
+                image_topic,
+                topics.QUERY_POINTS,
+                topics.GROUND_TRUTH,
+                topics.DEPTH_GROUND_TRUTH,
+                topics.DESCRIPTION,
+            )
+            if t in bag.topics
+        ]
         for message in bag.messages(wanted):
             collected.add(message.topic, message.log_time_ns, bag.decode(message))
         for topic in wanted:
             if collected.counts.get(topic, 0) != bag.topics[topic].count:
-                raise BagError(f"{bag.path}: metadata.yaml lists {bag.topics[topic].count} messages on {topic} but the bag holds {collected.counts.get(topic, 0)}: it is truncated")
+                raise BagError(
+                    f"{bag.path}: metadata.yaml lists {bag.topics[topic].count} messages on {topic} but the bag "
+                    f"holds {collected.counts.get(topic, 0)}: it is truncated"
+                )
         description = collected.description
         if description is not None and description.ground_truth and not with_truth:
-            raise BagError(f"{bag.path}: missing topic {topics.GROUND_TRUTH}: its description says it was packed with ground truth")
+            raise BagError(
+                f"{bag.path}: missing topic {topics.GROUND_TRUTH}: its description says it was packed with ground truth"
+            )
         frames = collected.frames(with_truth)
         played = tuple(t for t in topics.PLAYED if t in bag.topics)
     return InputBag(Path(path), image_topic, frames, description, played)

@@ -62,7 +62,9 @@ def _encoded(path: Path, name: str) -> tuple[bytes, str]:
     for signature, fmt in SIGNATURES.items():
         if data.startswith(signature):
             return data, fmt
-    raise DatasetError(name, "the compressed option keeps the file's own bytes, which must be JPEG or PNG; this file is neither")
+    raise DatasetError(
+        name, "the compressed option keeps the file's own bytes, which must be JPEG or PNG; this file is neither"
+    )
 
 
 def dataset_frame(image: DatasetImage, compressed: bool) -> Frame:
@@ -86,15 +88,23 @@ def dataset_frame(image: DatasetImage, compressed: bool) -> Frame:
     )
 
 
-def folder_frame(path: Path, points: Sequence[tuple[float, float]], intrinsics: Intrinsics | None, compressed: bool) -> Frame:
+def folder_frame(
+    path: Path, points: Sequence[tuple[float, float]], intrinsics: Intrinsics | None, compressed: bool
+) -> Frame:
     """A user's image: the given pixels, the given calibration (or the default), no ground truth."""
     rgb = read_image(path, path.name)
     height, width = rgb.shape[:2]
     outside = [p for p in points if not (0 <= p[0] < width and 0 <= p[1] < height)]
     if outside:
-        raise DatasetError(path.name, f"query point {outside[0][0]:g},{outside[0][1]:g} lies outside the {width}x{height} image")
+        raise DatasetError(
+            path.name, f"query point {outside[0][0]:g},{outside[0][1]:g} lies outside the {width}x{height} image"
+        )
     if intrinsics is not None and intrinsics.size != (height, width):
-        raise DatasetError(path.name, f"the camera calibration is for {intrinsics.width}x{intrinsics.height} images, this one is {width}x{height}")
+        raise DatasetError(
+            path.name,
+            f"the camera calibration is for {intrinsics.width}x{intrinsics.height} images, this one is "
+            f"{width}x{height}",
+        )
     return Frame(
         name=path.name,
         rgb=rgb,
@@ -130,7 +140,18 @@ def _write_frame(bag: BagWriter, frame: Frame, index: int, stamp_ns: int, datase
     if frame.annotation is not None:
         height, width = frame.rgb.shape[:2]
         stamp = divmod(stamp_ns, 1_000_000_000)
-        truth = content.FrameTruth(index, stamp, dataset, split, width, height, frame.annotation, frame.points, frame.camera, frame.depth_m is not None)
+        truth = content.FrameTruth(
+            index,
+            stamp,
+            dataset,
+            split,
+            width,
+            height,
+            frame.annotation,
+            frame.points,
+            frame.camera,
+            frame.depth_m is not None,
+        )
         bag.write(topics.GROUND_TRUTH, stamp_ns + 3, content.string(truth.to_json()))
     bag.write(topics.QUERY_POINTS, stamp_ns + 4, content.query_points(frame.points, hdr))
 
@@ -167,7 +188,9 @@ def write_bag(
                 frame = make()
             except DatasetError as exc:
                 if not skip_bad:
-                    raise PackRefused(f"{exc}; nothing written (--skip-bad leaves bad images out)", [str(exc)]) from None
+                    raise PackRefused(
+                        f"{exc}; nothing written (--skip-bad leaves bad images out)", [str(exc)]
+                    ) from None
                 left_out.append(str(exc))
                 continue
             _write_frame(bag, frame, index, START_NS + index * interval_ns, dataset or "", split or "")
@@ -181,7 +204,13 @@ def write_bag(
 
 
 def pack_split(
-    split: DatasetSplit, out: str | os.PathLike, *, compressed: bool = False, skip_bad: bool = False, interval_s: float = 1.0, replace: bool = False
+    split: DatasetSplit,
+    out: str | os.PathLike,
+    *,
+    compressed: bool = False,
+    skip_bad: bool = False,
+    interval_s: float = 1.0,
+    replace: bool = False,
 ) -> PackResult:
     """An annotated split (load_split(..., skip_bad=True)) as an input bag with ground truth.
 
@@ -190,7 +219,8 @@ def pack_split(
     problems = [str(e) for e in split.bad]
     if problems and not skip_bad:
         raise PackRefused(
-            f"{len(problems)} bad entr{'y' if len(problems) == 1 else 'ies'} in {split.dataset}/{split.split} (first: {problems[0]}); "
+            f"{len(problems)} bad entr{'y' if len(problems) == 1 else 'ies'} in {split.dataset}/{split.split} "
+            f"(first: {problems[0]}); "
             "nothing written (--skip-bad leaves them out)",
             problems,
         )

@@ -48,9 +48,15 @@ class Recorder:
         for topic, msgtype in sorted(outputs.items()):
             if topic in self._subscriptions:
                 continue
-            offered = [offered_qos(info.qos_profile) for info in self.harness.publishers_info(topic) if not self.harness.own(info)]
+            offered = [
+                offered_qos(info.qos_profile)
+                for info in self.harness.publishers_info(topic)
+                if not self.harness.own(info)
+            ]
             self.bag.add_topic(topic, msgtype, offered)
-            self._subscriptions[topic] = self.harness.raw_subscription(topic, msgtype, topics.RECORD_QOS, lambda data, topic=topic: self._on_message(topic, data))
+            self._subscriptions[topic] = self.harness.raw_subscription(
+                topic, msgtype, topics.RECORD_QOS, lambda data, topic=topic: self._on_message(topic, data)
+            )
 
     @property
     def topics(self) -> tuple[str, ...]:
@@ -87,7 +93,9 @@ class Recorder:
         DDS: every 3 s), long after the ~/evaluation of the same frame.
         """
         own = self.evaluation_topic.rsplit("/", 1)[0] + "/"
-        per_answer = [t for t in self._subscriptions if t.startswith(own) and t[len(own):] not in topics.OCCASIONAL_OUTPUTS]
+        per_answer = [
+            t for t in self._subscriptions if t.startswith(own) and t[len(own) :] not in topics.OCCASIONAL_OUTPUTS
+        ]
 
         def complete() -> bool:
             caught_up = all(self.counts.get(t, 0) >= len(self.answers) + len(self.repeated) for t in per_answer)

@@ -36,14 +36,16 @@ class FrameReplay:
     latency_s: float | None  # from the frame's last input to its answer; None: never answered
 
     def to_json(self) -> str:
-        return json.dumps({
-            "schema": REPLAY_SCHEMA,
-            "version": REPLAY_VERSION,
-            "index": self.index,
-            "image": self.name,
-            "stamp": {"sec": self.stamp[0], "nanosec": self.stamp[1]},
-            "latency_s": self.latency_s,
-        })
+        return json.dumps(
+            {
+                "schema": REPLAY_SCHEMA,
+                "version": REPLAY_VERSION,
+                "index": self.index,
+                "image": self.name,
+                "stamp": {"sec": self.stamp[0], "nanosec": self.stamp[1]},
+                "latency_s": self.latency_s,
+            }
+        )
 
 
 def parse_frame_replay(text: str) -> FrameReplay:
@@ -52,7 +54,12 @@ def parse_frame_replay(text: str) -> FrameReplay:
         if doc.get("schema") != REPLAY_SCHEMA or doc.get("version") != REPLAY_VERSION:
             raise ValueError(f"not a {REPLAY_SCHEMA} v{REPLAY_VERSION} document")
         latency = doc["latency_s"]
-        return FrameReplay(int(doc["index"]), str(doc["image"]), (int(doc["stamp"]["sec"]), int(doc["stamp"]["nanosec"])), None if latency is None else float(latency))
+        return FrameReplay(
+            int(doc["index"]),
+            str(doc["image"]),
+            (int(doc["stamp"]["sec"]), int(doc["stamp"]["nanosec"])),
+            None if latency is None else float(latency),
+        )
     except (json.JSONDecodeError, KeyError, TypeError, AttributeError) as exc:
         raise ValueError(f"replay log entry: {exc}") from None
 
@@ -115,7 +122,9 @@ def replay(
                 if rate == "fast":
                     harness.spin_until(lambda: stamp in answers or failed(), timeout_s)
     last_sent = max(sent.values(), default=time.monotonic())
-    harness.spin_until(lambda: failed() or all(s in answers for s in sent), max(0.0, last_sent + timeout_s - time.monotonic()))
+    harness.spin_until(
+        lambda: failed() or all(s in answers for s in sent), max(0.0, last_sent + timeout_s - time.monotonic())
+    )
     return ReplayLog(tuple(_entry(f, sent.get(f.stamp), answers.get(f.stamp)) for f in frames), stopped)
 
 

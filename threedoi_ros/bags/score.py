@@ -41,10 +41,17 @@ class ScoredRun:
 
 def evaluation_topic(bag: BagReader) -> str:
     """The one ~/evaluation topic of a recording."""
-    found = [t for t, info in bag.topics.items() if t.endswith("/" + topics.EVALUATION) and info.msgtype == "std_msgs/msg/String"]
+    found = [
+        t
+        for t, info in bag.topics.items()
+        if t.endswith("/" + topics.EVALUATION) and info.msgtype == "std_msgs/msg/String"
+    ]
     if len(found) != 1:
         what = "no" if not found else f"{len(found)} ({', '.join(found)})"
-        raise BagError(f"{bag.path}: {what} ~/{topics.EVALUATION} topics; the recording must hold one node's answers (publish.evaluation:=true)")
+        raise BagError(
+            f"{bag.path}: {what} ~/{topics.EVALUATION} topics; the recording must hold one node's answers "
+            "(publish.evaluation:=true)"
+        )
     return found[0]
 
 
@@ -86,7 +93,9 @@ def score_recording(recording: str | os.PathLike, inputs: InputBag, *, gallery_s
     """Score the answers in `recording` against `inputs` (read_input_bag of the bag that was played)."""
     recording = Path(recording)
     if not inputs.ground_truth:
-        raise BagError(f"{inputs.path}: has no ground truth ({topics.GROUND_TRUTH}), so there is nothing to score against")
+        raise BagError(
+            f"{inputs.path}: has no ground truth ({topics.GROUND_TRUTH}), so there is nothing to score against"
+        )
     log = replay_log(recording)
     replayed = {e.stamp for e in log} if log is not None else None
     frames = [f for f in inputs.frames if replayed is None or f.stamp in replayed]
@@ -95,7 +104,10 @@ def score_recording(recording: str | os.PathLike, inputs: InputBag, *, gallery_s
         scope.append(f"only {len(frames)} of the bag's {len(inputs.frames)} frames were replayed (--limit)")
     if inputs.description is not None and inputs.description.skipped:
         skipped = inputs.description.skipped
-        scope.append(f"{len(skipped)} images of the split were left out when the bag was packed (--skip-bad), first: {skipped[0]}")
+        scope.append(
+            f"{len(skipped)} images of the split were left out when the bag was packed (--skip-bad), first: "
+            f"{skipped[0]}"
+        )
 
     problems: list[str] = []
     scorer = Scorer(inputs.dataset, gallery_size=gallery_size)
@@ -134,13 +146,23 @@ def score_recording(recording: str | os.PathLike, inputs: InputBag, *, gallery_s
     stray = [s for s in pending if s not in by_stamp]
 
     if unanswered:
-        problems.append(f"{len(unanswered)} of {len(frames)} frames have no answer in the recording: {_names(unanswered)}")
+        problems.append(
+            f"{len(unanswered)} of {len(frames)} frames have no answer in the recording: {_names(unanswered)}"
+        )
     if mismatched:
-        problems.append(f"{len(mismatched)} answers are for other query points than the bag asked: {_names(mismatched)}")
+        problems.append(
+            f"{len(mismatched)} answers are for other query points than the bag asked: {_names(mismatched)}"
+        )
     if repeated:
-        problems.append(f"{len(repeated)} frames were answered more than once (first: {stamp_text(repeated[0])}); the first answer was scored")
+        problems.append(
+            f"{len(repeated)} frames were answered more than once (first: {stamp_text(repeated[0])}); the first "
+            "answer was scored"
+        )
     if stray:
-        problems.append(f"{len(stray)} answers are for stamps the bag does not hold (first: {stamp_text(stray[0])}): another source published into the run")
+        problems.append(
+            f"{len(stray)} answers are for stamps the bag does not hold (first: {stamp_text(stray[0])}): another "
+            "source published into the run"
+        )
     latency = None
     if log is not None:
         answered = [e.latency_s for e in log if e.latency_s is not None]

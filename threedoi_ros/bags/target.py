@@ -62,8 +62,11 @@ def remappings() -> dict[str, str]:
 
 def attach_hint(node: str) -> str:
     """How to start a node that `--attach` can use."""
-    remaps = " ".join(f"-r {relative}:={topic}" for relative, topic in remappings().items() if relative != "image/compressed")
-    return f"ros2 run threedoi_ros interaction_node --ros-args -p publish.evaluation:=true -p image_reliability:=reliable {remaps}"
+    remaps = " ".join(
+        f"-r {relative}:={topic}" for relative, topic in remappings().items() if relative != "image/compressed"
+    )
+    parameters = "-p publish.evaluation:=true -p image_reliability:=reliable"
+    return f"ros2 run threedoi_ros interaction_node --ros-args {parameters} {remaps}"
 
 
 @dataclass
@@ -93,7 +96,10 @@ def start(harness: Harness, settings: NodeSettings, env: dict[str, str]) -> Targ
     """Start the installed interaction_node in the harness' domain; FileNotFoundError if it is not built."""
     full_name = "/" + topics.NODE_NAME
     if harness.node_exists(full_name):
-        raise NodeUnavailable(f"a node {full_name} already runs in ROS_DOMAIN_ID={harness.domain_id}: use --attach, or another ROS_DOMAIN_ID")
+        raise NodeUnavailable(
+            f"a node {full_name} already runs in ROS_DOMAIN_ID={harness.domain_id}: use --attach, or another "
+            "ROS_DOMAIN_ID"
+        )
     process = NodeProcess(settings.parameters(), remappings(), env=env)
     return Target(full_name, process)
 
@@ -122,7 +128,11 @@ def outputs(harness: Harness, target: Target, timeout_s: float) -> dict[str, str
         found.update(harness.published_by(target.name))
         if configured_at is None and any(not topics.is_infrastructure(t) for t in found):
             configured_at = time.monotonic()
-        settled = target.process is None and configured_at is not None and time.monotonic() - configured_at > DISCOVERY_GRACE_S
+        settled = (
+            target.process is None
+            and configured_at is not None
+            and time.monotonic() - configured_at > DISCOVERY_GRACE_S
+        )
         return target.evaluation_topic in found or target.failure() is not None or settled
 
     harness.spin_until(seen, timeout_s)
@@ -130,10 +140,18 @@ def outputs(harness: Harness, target: Target, timeout_s: float) -> dict[str, str
         raise NodeUnavailable(f"the node could not start: {why}")
     if target.evaluation_topic not in found:
         if target.process is None and configured_at is not None:
-            raise NodeUnavailable(f"node {target.name} does not publish {target.evaluation_topic}: restart it with -p publish.evaluation:=true")
+            raise NodeUnavailable(
+                f"node {target.name} does not publish {target.evaluation_topic}: restart it with -p "
+                "publish.evaluation:=true"
+            )
         if target.process is None:
-            raise NodeUnavailable(f"node {target.name} published nothing within {timeout_s:g} s: is it configured and active (autostart:=true)?")
-        raise NodeUnavailable(f"{target.name} did not come up within {timeout_s:g} s (its last output: {_last_line(target)})")
+            raise NodeUnavailable(
+                f"node {target.name} published nothing within {timeout_s:g} s: is it configured and active "
+                "(autostart:=true)?"
+            )
+        raise NodeUnavailable(
+            f"{target.name} did not come up within {timeout_s:g} s (its last output: {_last_line(target)})"
+        )
     return {topic: kind for topic, kind in found.items() if not topics.is_infrastructure(topic)}
 
 
@@ -142,11 +160,16 @@ def _last_line(target: Target) -> str:
     return lines[-1] if lines else "none"
 
 
-def wait_ready(harness: Harness, target: Target, publishers: dict[str, Any], recorder_matched: Callable[[], bool], timeout_s: float) -> None:
+def wait_ready(
+    harness: Harness, target: Target, publishers: dict[str, Any], recorder_matched: Callable[[], bool], timeout_s: float
+) -> None:
     """Until the node subscribes to every played topic and the recorder sees every output's publisher;
     then check that nobody else publishes into the replay."""
+
     def wired() -> bool:
-        return target.failure() is not None or (all(p.get_subscription_count() > 0 for p in publishers.values()) and recorder_matched())
+        return target.failure() is not None or (
+            all(p.get_subscription_count() > 0 for p in publishers.values()) and recorder_matched()
+        )
 
     harness.spin_until(wired, timeout_s)
     if (why := target.failure()) is not None:
@@ -168,13 +191,20 @@ def _check_alone(harness: Harness, target: Target, publishers: dict[str, Any]) -
     for topic in publishers:
         others = [i for i in harness.publishers_info(topic) if not harness.own(i)]
         if others:
-            raise NodeUnavailable(f"{others[0].node_namespace.rstrip('/')}/{others[0].node_name} also publishes {topic} in {domain}: choose a free ROS_DOMAIN_ID")
+            raise NodeUnavailable(
+                f"{others[0].node_namespace.rstrip('/')}/{others[0].node_name} also publishes {topic} in {domain}: "
+                "choose a free ROS_DOMAIN_ID"
+            )
     answering = harness.publishers_info(target.evaluation_topic)
     if len(answering) != 1:
-        raise NodeUnavailable(f"{len(answering)} publishers of {target.evaluation_topic} in {domain}: two nodes share the name {target.name}")
+        raise NodeUnavailable(
+            f"{len(answering)} publishers of {target.evaluation_topic} in {domain}: two nodes share the name "
+            f"{target.name}"
+        )
     for info in harness.subscriptions_info(topics.IMAGE) + harness.subscriptions_info(topics.COMPRESSED_IMAGE):
         if not harness.own(info) and info.qos_profile.reliability.name != "RELIABLE":
             target.warnings.append(
-                f"{info.node_namespace.rstrip('/')}/{info.node_name} subscribes to images with best-effort QoS: large frames may be lost (misses); "
+                f"{info.node_namespace.rstrip('/')}/{info.node_name} subscribes to images with best-effort QoS: "
+                "large frames may be lost (misses); "
                 "restart it with -p image_reliability:=reliable"
             )

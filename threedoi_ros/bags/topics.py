@@ -47,7 +47,7 @@ NODE_NAME = "interaction_node"
 EVALUATION = "evaluation"  # the node's ~/evaluation, the output that is scored
 # The node's outputs published for some answers only (metric depth needs a depth image): a recording
 # does not wait for one of them per answer.
-OCCASIONAL_OUTPUTS = ("depth", "depth/camera_info")
+OCCASIONAL_OUTPUTS = ("depth/image", "depth/camera_info")
 # Topics a node publishes that are ROS plumbing, not answers: never recorded.
 INFRASTRUCTURE = ("/rosout", "/parameter_events")
 INFRASTRUCTURE_SUFFIXES = ("/transition_event",)

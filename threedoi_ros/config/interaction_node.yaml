@@ -15,7 +15,7 @@
 
     # Inputs.
     image_transport: raw     # raw: `image`; compressed: `image/compressed` (jpeg/png)
-    image_reliability: best_effort   # best_effort (sensor data) or reliable; see README "QoS"
+    image_reliability: best_effort   # best_effort (sensor data) or reliable; see docs/node.md "QoS choices"
     image_depth: 5           # history depth of image, camera_info, depth
     query_depth: 10          # history depth of the (reliable) query subscriptions
     output_depth: 5          # history depth of the outputs
@@ -25,6 +25,8 @@
     query_timeout: 2.0       # s a stamped query waits for its image (a frame for its own camera info)
     frame_cache: 30          # recent frames kept for stamped queries
     pending_queries: 16      # queries waiting for inference before the oldest is dropped
+    max_queries: 32          # query points one message or request may ask (1..255); more: refused
+    max_image_pixels: 16777216  # width x height above which an image is refused before decoding (4096x4096)
 
     # Outputs (all under the node's namespace, ~/...). A switched-on output is still computed and
     # published only while it has a subscriber; nobody subscribed to any: no frame is even encoded.
@@ -33,7 +35,7 @@
       masks: true            # ~/masks, mono8 label image
       affordance: true       # ~/affordance, 32FC1
       affordance_color: true # ~/affordance/color, bgr8
-      depth: true            # ~/depth, 32FC1 metres, only when fitted to a depth image; with ~/depth/camera_info
+      depth: true            # ~/depth/image, 32FC1 metres, only when fitted to a depth image; with ~/depth/camera_info
       depth_relative: true   # ~/depth/relative, 32FC1 from the depth prior (not metric), every answer
       overlay: true          # ~/overlay, bgr8 for rqt_image_view
       overlay_compressed: true  # ~/overlay/compressed, JPEG, for viewing over Wi-Fi

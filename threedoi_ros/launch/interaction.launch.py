@@ -35,15 +35,36 @@ def generate_launch_description() -> LaunchDescription:
             default_value=PathJoinSubstitution([FindPackageShare("threedoi_ros"), "config", "interaction_node.yaml"]),
             description="parameters file of the node (its key /**/interaction_node matches it in any namespace)",
         ),
-        DeclareLaunchArgument("image_transport", default_value="raw", choices=["raw", "compressed"],
-                              description="raw: subscribe to the image topic; compressed: to <image>/compressed"),
-        DeclareLaunchArgument("image", default_value=INPUTS["image"], description="colour image topic (sensor_msgs/Image)"),
-        DeclareLaunchArgument("camera_info", default_value=INPUTS["camera_info"], description="camera info of the colour image"),
-        DeclareLaunchArgument("depth", default_value=INPUTS["depth"], description="depth image registered to the colour image (16UC1 mm or 32FC1 m)"),
-        DeclareLaunchArgument("query_point", default_value=INPUTS["query_point"],
-                              description="geometry_msgs/Point clicks on the latest image (rqt_image_view: <image>_mouse_left)"),
-        DeclareLaunchArgument("query_point_stamped", default_value=INPUTS["query_point_stamped"], description="geometry_msgs/PointStamped queries"),
-        DeclareLaunchArgument("query_points", default_value=INPUTS["query_points"], description="geometry_msgs/PolygonStamped queries"),
+        DeclareLaunchArgument(
+            "image_transport",
+            default_value="raw",
+            choices=["raw", "compressed"],
+            description="raw: subscribe to the image topic; compressed: to <image>/compressed",
+        ),
+        DeclareLaunchArgument(
+            "image", default_value=INPUTS["image"], description="colour image topic (sensor_msgs/Image)"
+        ),
+        DeclareLaunchArgument(
+            "camera_info", default_value=INPUTS["camera_info"], description="camera info of the colour image"
+        ),
+        DeclareLaunchArgument(
+            "depth",
+            default_value=INPUTS["depth"],
+            description="depth image registered to the colour image (16UC1 mm or 32FC1 m)",
+        ),
+        DeclareLaunchArgument(
+            "query_point",
+            default_value=INPUTS["query_point"],
+            description="geometry_msgs/Point clicks on the latest image (rqt_image_view: <image>_mouse_left)",
+        ),
+        DeclareLaunchArgument(
+            "query_point_stamped",
+            default_value=INPUTS["query_point_stamped"],
+            description="geometry_msgs/PointStamped queries",
+        ),
+        DeclareLaunchArgument(
+            "query_points", default_value=INPUTS["query_points"], description="geometry_msgs/PolygonStamped queries"
+        ),
     ]
     remappings = [(name, LaunchConfiguration(name)) for name in INPUTS]
     remappings.append(("image/compressed", [LaunchConfiguration("image"), "/compressed"]))

@@ -7,7 +7,9 @@ from typing import Any
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 
 
-def status_array(stamp: Any, name: str, hardware_id: str, level_ok: bool, message: str, values: dict[str, object]) -> DiagnosticArray:
+def status_array(
+    stamp: Any, name: str, hardware_id: str, level_ok: bool, message: str, values: dict[str, object]
+) -> DiagnosticArray:
     status = DiagnosticStatus(
         level=DiagnosticStatus.OK if level_ok else DiagnosticStatus.WARN,
         name=name,

@@ -13,16 +13,16 @@ from typing import Any
 
 import numpy as np
 from geometry_msgs.msg import Point, Vector3
-from threedoi_msgs.msg import Classification, Interaction, InteractionArray
 
-from threedoi_ros.inference.frame import FrameAnswer, Lifted
+from threedoi_msgs.msg import Classification, Interaction, InteractionArray
 from threedoi_ros.geometry import Intrinsics
-from threedoi_ros.render.overlay import MAX_LABELS
-from threedoi_ros.inference.preprocess import validate_points
 from threedoi_ros.heads import Classification as HeadAnswer
+from threedoi_ros.inference.frame import FrameAnswer, Lifted
+from threedoi_ros.inference.preprocess import DEFAULT_LIMITS, InputLimits, validate_points
 from threedoi_ros.inference.results import QueryResult
 
 from . import camera_info, image
+
 
 def _point(values: Any) -> Point:
     v = np.asarray(values, dtype=np.float64).ravel()
@@ -36,7 +36,9 @@ def _vector(values: Any) -> Vector3:
 
 def _classification(head: HeadAnswer) -> Classification:
     probs = head.probs
-    return Classification(label=head.label, classes=list(head.classes), probabilities=[float(probs[c]) for c in head.classes])
+    return Classification(
+        label=head.label, classes=list(head.classes), probabilities=[float(probs[c]) for c in head.classes]
+    )
 
 
 def interaction(index: int, result: QueryResult, lifted: Lifted) -> Interaction:
@@ -71,7 +73,11 @@ def interaction(index: int, result: QueryResult, lifted: Lifted) -> Interaction:
     if it.plane is not None:
         msg.has_surface_normal, msg.surface_normal = True, _vector(it.plane.normal)
     if it.axis is not None:
-        msg.has_rotation_axis, msg.axis_point, msg.axis_direction = True, _point(it.axis.point_m), _vector(it.axis.direction)
+        msg.has_rotation_axis, msg.axis_point, msg.axis_direction = (
+            True,
+            _point(it.axis.point_m),
+            _vector(it.axis.direction),
+        )
     if it.direction is not None:
         msg.has_sliding_direction, msg.sliding_direction = True, _vector(it.direction)
     if it.motion is not None:
@@ -90,8 +96,13 @@ def interaction_array(answer: FrameAnswer, header: Any, model: dict[str, str], l
         header=header,
         width=camera.width,
         height=camera.height,
-        camera_source=InteractionArray.CAMERA_SOURCE_CAMERA_INFO if camera.calibrated else InteractionArray.CAMERA_SOURCE_DEFAULT,
-        fx=float(camera.fx), fy=float(camera.fy), cx=float(camera.cx), cy=float(camera.cy),
+        camera_source=InteractionArray.CAMERA_SOURCE_CAMERA_INFO
+        if camera.calibrated
+        else InteractionArray.CAMERA_SOURCE_DEFAULT,
+        fx=float(camera.fx),
+        fy=float(camera.fy),
+        cx=float(camera.cx),
+        cy=float(camera.cy),
         depth_metric=bool(depth.metric),
         depth_source=InteractionArray.DEPTH_SOURCE_DEPTH_IMAGE if depth.metric else InteractionArray.DEPTH_SOURCE_PRIOR,
         depth_scale=float(depth.scale),
@@ -102,7 +113,7 @@ def interaction_array(answer: FrameAnswer, header: Any, model: dict[str, str], l
         device=str(model["device"]),
         precision=str(model["precision"]),
         latency_s=float(latency_s),
-        interactions=[interaction(i, r, l) for i, (r, l) in enumerate(zip(answer.results, answer.lifted))],
+        interactions=[interaction(i, r, lift) for i, (r, lift) in enumerate(zip(answer.results, answer.lifted))],
     )
 
 
@@ -117,15 +128,16 @@ class ServiceQuery:
     points: np.ndarray  # (N, 2) float64 pixels
 
 
-def service_query(request: Any) -> ServiceQuery:
+def service_query(request: Any, limits: InputLimits = DEFAULT_LIMITS) -> ServiceQuery:
     """A QueryInteractions request's inputs; ValueError with a one-line reason if unusable.
 
-    The points must be finite and inside the image (at most MAX_LABELS), the camera info valid
+    The image (and depth) at most `limits.max_pixels`, the points finite and inside the image (at
+    most `limits.max_queries`, counted before they are read), the camera info valid
     unless its K is all zero, the depth image (unless it has no data) of the image's size. Whether
     the camera info fits the image's size is the answer's to check (answer.camera_for_image).
     """
     try:
-        rgb = image.image_to_rgb(request.image)
+        rgb = image.image_to_rgb(request.image, limits.max_pixels)
     except ValueError as exc:
         raise ValueError(f"image: {exc}") from None
     height, width = rgb.shape[:2]
@@ -138,12 +150,14 @@ def service_query(request: Any) -> ServiceQuery:
     depth = None
     if len(request.depth.data) > 0:
         try:
-            depth = image.depth_to_array(request.depth)
+            depth = image.depth_to_array(request.depth, limits.max_pixels)
         except ValueError as exc:
             raise ValueError(f"depth: {exc}") from None
         if depth.shape != (height, width):
             raise ValueError(f"depth: {depth.shape[1]}x{depth.shape[0]} is not the image's size {width}x{height}")
-    points = validate_points([[float(p.x), float(p.y)] for p in request.points] or np.zeros((0, 2)), (height, width))
-    if len(points) > MAX_LABELS:
-        raise ValueError(f"points: at most {MAX_LABELS} per request (the masks are a mono8 label image), got {len(points)}")
+    if len(request.points) > limits.max_queries:
+        raise ValueError(f"points: at most {limits.max_queries} per request, got {len(request.points)}")
+    points = validate_points(
+        [[float(p.x), float(p.y)] for p in request.points] or np.zeros((0, 2)), (height, width), limits=limits
+    )
     return ServiceQuery(request.image.header, rgb, intrinsics, depth, points)

@@ -1,6 +1,6 @@
 """The `~/interactions` JSON: the machine interface for manipulation stacks.
 
-Schema `threedoi_ros/interactions`, version 1 (documented in the README). Pixels are the colour
+Schema `threedoi_ros/interactions`, version 1 (documented in docs/node.md). Pixels are the colour
 image's (x right, y down); 3D values are metres in the image's optical frame (x right, y down,
 z forward), the frame of the image header.
 """
@@ -26,8 +26,19 @@ def _vec(values: np.ndarray | None, digits: int = 4) -> list[float] | None:
 def _lifted_json(lifted: Lifted) -> dict[str, Any]:
     it = lifted.interaction
     if it is None:
-        return {"grasp": None, "surface_normal": None, "axis_3d": None, "translation_direction": None, "motion": None, "note": lifted.error}
-    grasp = None if it.grasp is None else {"pixel": _vec(it.grasp.pixel, 2), "point_m": _vec(it.grasp.point_m), "source": it.grasp.source}
+        return {
+            "grasp": None,
+            "surface_normal": None,
+            "axis_3d": None,
+            "translation_direction": None,
+            "motion": None,
+            "note": lifted.error,
+        }
+    grasp = (
+        None
+        if it.grasp is None
+        else {"pixel": _vec(it.grasp.pixel, 2), "point_m": _vec(it.grasp.point_m), "source": it.grasp.source}
+    )
     motion = None
     if it.motion is not None:
         motion = {
@@ -39,14 +50,18 @@ def _lifted_json(lifted: Lifted) -> dict[str, Any]:
     return {
         "grasp": grasp,
         "surface_normal": _vec(None if it.plane is None else it.plane.normal),
-        "axis_3d": None if it.axis is None else {"point_m": _vec(it.axis.point_m), "direction": _vec(it.axis.direction)},
+        "axis_3d": None
+        if it.axis is None
+        else {"point_m": _vec(it.axis.point_m), "direction": _vec(it.axis.direction)},
         "translation_direction": _vec(it.direction),
         "motion": motion,
         "note": it.reason,
     }
 
 
-def interactions_document(answer: FrameAnswer, header: Any, model: dict[str, Any], latency_s: float | None = None) -> dict[str, Any]:
+def interactions_document(
+    answer: FrameAnswer, header: Any, model: dict[str, Any], latency_s: float | None = None
+) -> dict[str, Any]:
     """The JSON document for one answered frame (as a dict)."""
     camera = answer.intrinsics
     depth = answer.depth
@@ -56,7 +71,13 @@ def interactions_document(answer: FrameAnswer, header: Any, model: dict[str, Any
         "stamp": {"sec": int(header.stamp.sec), "nanosec": int(header.stamp.nanosec)},
         "frame_id": str(header.frame_id),
         "image": {"width": camera.width, "height": camera.height},
-        "camera": {"fx": camera.fx, "fy": camera.fy, "cx": camera.cx, "cy": camera.cy, "source": "camera_info" if camera.calibrated else "default"},
+        "camera": {
+            "fx": camera.fx,
+            "fy": camera.fy,
+            "cx": camera.cx,
+            "cy": camera.cy,
+            "source": "camera_info" if camera.calibrated else "default",
+        },
         "depth": {
             "metric": depth.metric,
             "source": "depth_image" if depth.metric else "prior",
@@ -68,7 +89,10 @@ def interactions_document(answer: FrameAnswer, header: Any, model: dict[str, Any
         },
         "model": model,
         "latency_s": None if latency_s is None else round(latency_s, 4),
-        "queries": [{"index": i + 1, **query_json(r), **_lifted_json(l)} for i, (r, l) in enumerate(zip(answer.results, answer.lifted))],
+        "queries": [
+            {"index": i + 1, **query_json(r), **_lifted_json(lift)}
+            for i, (r, lift) in enumerate(zip(answer.results, answer.lifted))
+        ],
     }
 
 

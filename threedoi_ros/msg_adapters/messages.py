@@ -17,7 +17,10 @@ def make_message(cls: type[M], **fields: Any) -> M:
     rclpy classes take bytes for uint8[] fields; rosbags' message dataclasses hold numpy arrays.
     """
     if dataclasses.is_dataclass(cls):
-        fields = {k: np.frombuffer(v, dtype=np.uint8).copy() if isinstance(v, (bytes, bytearray)) else v for k, v in fields.items()}
+        fields = {
+            k: np.frombuffer(v, dtype=np.uint8).copy() if isinstance(v, (bytes, bytearray)) else v
+            for k, v in fields.items()
+        }
     return cls(**fields)
 
 

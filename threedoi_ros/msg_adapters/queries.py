@@ -44,10 +44,16 @@ def from_point(msg: Any) -> Query:
 
 def from_point_stamped(msg: Any) -> Query:
     """geometry_msgs/PointStamped: one pixel of the image with that stamp."""
-    return Query(_checked(np.array([[float(msg.point.x), float(msg.point.y)]]), "PointStamped"), _stamp_or_latest(msg.header))
+    return Query(
+        _checked(np.array([[float(msg.point.x), float(msg.point.y)]]), "PointStamped"), _stamp_or_latest(msg.header)
+    )
 
 
-def from_polygon_stamped(msg: Any) -> Query:
-    """geometry_msgs/PolygonStamped: several pixels (its vertices, in order) of one image."""
+def from_polygon_stamped(msg: Any, max_points: int = 255) -> Query:
+    """geometry_msgs/PolygonStamped: several pixels (its vertices, in order) of one image; more
+    than `max_points` vertices are refused before any is read."""
+    count = len(msg.polygon.points)
+    if count > max_points:
+        raise ValueError(f"PolygonStamped has {count} points, more than the {max_points} queries allowed per message")
     points = np.array([[float(p.x), float(p.y)] for p in msg.polygon.points], dtype=np.float64).reshape(-1, 2)
     return Query(_checked(points, "PolygonStamped"), _stamp_or_latest(msg.header))

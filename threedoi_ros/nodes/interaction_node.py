@@ -40,15 +40,16 @@ from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
 from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
 from sensor_msgs.msg import CameraInfo, CompressedImage, Image
 from std_msgs.msg import String
-from threedoi_msgs.msg import InteractionArray
-from threedoi_msgs.srv import QueryInteractions
 from visualization_msgs.msg import MarkerArray
 
 from msg_adapters import camera_info, diagnostics, evaluation, image, interaction_msgs, interactions, markers, queries
 from msg_adapters.messages import stamp_key
+from threedoi_msgs.msg import InteractionArray
+from threedoi_msgs.srv import QueryInteractions
 from threedoi_ros.geometry import Intrinsics, LiftSettings, metric_depth
 from threedoi_ros.inference.frame import FrameAnswer, answer_frame, intrinsics_fit
 from threedoi_ros.inference.predictor import Predictor
+from threedoi_ros.inference.preprocess import DEFAULT_LIMITS, InputLimits
 from threedoi_ros.render.overlay import draw_overlay, heat_overlay
 
 from . import parameters
@@ -56,15 +57,25 @@ from .frames import Frame, PendingQueries, PendingQuery, StampCache
 from .stats import NodeStats
 from .worker import InferenceWorker, Job
 
+DEPENDENT_OUTPUTS = {"depth": ("depth_camera_info",)}  # published with an output, switched with it
 THROTTLE_S = 2.0  # the same warning at most this often
 SHUTDOWN_WAIT_S = 1.0  # how long a signalled process waits for the inference in progress
 WAIT_SLICE_S = 0.1  # a service call rechecks shutdown this often while it waits for its answer
 
-# Output name (parameters.OUTPUTS, plus the camera info that goes with ~/depth) -> message type.
+# Output name (parameters.OUTPUTS, plus the camera info that goes with ~/depth/image) -> message type.
 OUTPUT_TYPES: dict[str, type] = {
-    "masks": Image, "affordance": Image, "affordance_color": Image, "depth": Image, "depth_camera_info": CameraInfo,
-    "depth_relative": Image, "overlay": Image, "overlay_compressed": CompressedImage, "markers": MarkerArray,
-    "interactions": InteractionArray, "interactions_json": String, "evaluation": String,
+    "masks": Image,
+    "affordance": Image,
+    "affordance_color": Image,
+    "depth": Image,
+    "depth_camera_info": CameraInfo,
+    "depth_relative": Image,
+    "overlay": Image,
+    "overlay_compressed": CompressedImage,
+    "markers": MarkerArray,
+    "interactions": InteractionArray,
+    "interactions_json": String,
+    "evaluation": String,
 }
 
 
@@ -88,6 +99,7 @@ class InteractionNode(LifecycleNode):
         parameters.declare(self)
         self.settings: parameters.Settings | None = None
         self.predictor: Predictor | None = None
+        self.limits = DEFAULT_LIMITS  # max_queries, max_image_pixels: what one message may ask
         self.worker: InferenceWorker | None = None
         self.stats = NodeStats()
         self._lock = threading.Lock()  # guards the caches below, shared with the worker thread (a leaf lock)
@@ -114,7 +126,11 @@ class InteractionNode(LifecycleNode):
         try:
             self.settings = parameters.read(self)
             s = self.settings
-            self.predictor = Predictor.open(str(s["checkpoint"]), device=s["device"], precision=s["precision"], threads=int(s["threads"]) or None)
+            self.limits = InputLimits(max_pixels=int(s["max_image_pixels"]), max_queries=int(s["max_queries"]))
+            self.predictor = Predictor.open(
+                str(s["checkpoint"]), device=s["device"], precision=s["precision"], threads=int(s["threads"]) or None
+            )
+            self.predictor.limits = self.limits
         except (ValueError, OSError) as exc:
             self.configure_error = " ".join(str(exc).split())
             self.get_logger().error(f"cannot configure: {self.configure_error}")
@@ -125,10 +141,16 @@ class InteractionNode(LifecycleNode):
         self._camera_infos = StampCache(int(s["frame_cache"]))
         self._pending = PendingQueries(int(s["pending_queries"]))
         qos = s.output_qos()
-        names = [n for n in parameters.OUTPUTS if s.publishes(n)] + (["depth_camera_info"] if s.publishes("depth") else [])
-        self._outputs = {n: self.create_lifecycle_publisher(OUTPUT_TYPES[n], parameters.output_topic(n), qos) for n in names}
+        # ~/depth/camera_info beside ~/depth/image; ~/evaluation (last in OUTPUTS) created last, since
+        # the bag harness starts recording once it discovers that one
+        names = [m for n in parameters.OUTPUTS if s.publishes(n) for m in (n, *DEPENDENT_OUTPUTS.get(n, ()))]
+        self._outputs = {
+            n: self.create_lifecycle_publisher(OUTPUT_TYPES[n], parameters.output_topic(n), qos) for n in names
+        }
         self._outputs["diagnostics"] = self.create_lifecycle_publisher(DiagnosticArray, "/diagnostics", 10)
-        self.worker = InferenceWorker(self._process, self._on_job_error, int(s["pending_queries"]), self._on_job_dropped)
+        self.worker = InferenceWorker(
+            self._process, self._on_job_error, int(s["pending_queries"]), self._on_job_dropped
+        )
         self.get_logger().info(f"model loaded from {s['checkpoint']}: {self.predictor.describe()}")
         return TransitionCallbackReturn.SUCCESS
 
@@ -136,7 +158,9 @@ class InteractionNode(LifecycleNode):
         s = self.settings
         image_qos = s.image_qos()
         if s["image_transport"] == "compressed":
-            self._inputs.append(self.create_subscription(CompressedImage, "image/compressed", self._on_compressed, image_qos))
+            self._inputs.append(
+                self.create_subscription(CompressedImage, "image/compressed", self._on_compressed, image_qos)
+            )
         else:
             self._inputs.append(self.create_subscription(Image, "image", self._on_image, image_qos))
         self._inputs += [
@@ -146,10 +170,16 @@ class InteractionNode(LifecycleNode):
             self.create_subscription(PointStamped, "query_point_stamped", self._on_point_stamped, s.query_qos()),
             self.create_subscription(PolygonStamped, "query_points", self._on_points, s.query_qos()),
         ]
-        self._service = self.create_service(QueryInteractions, "~/query", self._on_request, callback_group=self._service_group)
-        self._housekeeping = [self.create_timer(0.05, self._expire_queries), self.create_timer(float(s["diagnostics_period"]), self._report)]
+        self._service = self.create_service(
+            QueryInteractions, "~/query", self._on_request, callback_group=self._service_group
+        )
+        self._housekeeping = [
+            self.create_timer(0.05, self._expire_queries),
+            self.create_timer(float(s["diagnostics_period"]), self._report),
+        ]
         self.get_logger().info(
-            f"active: {'compressed ' if s['image_transport'] == 'compressed' else ''}images with {s['image_reliability']} QoS; "
+            f"active: {'compressed ' if s['image_transport'] == 'compressed' else ''}images with "
+            f"{s['image_reliability']} QoS; "
             f"tracking {'on' if self._live('tracking') else 'off'}; service {self._service.srv_name}"
         )
         return super().on_activate(state)
@@ -225,13 +255,15 @@ class InteractionNode(LifecycleNode):
 
     def _listeners(self) -> set[str]:
         """The outputs that have a subscriber now (what an answer computes and publishes)."""
-        return {name for name, pub in self._outputs.items() if name != "diagnostics" and pub.get_subscription_count() > 0}
+        return {
+            name for name, pub in self._outputs.items() if name != "diagnostics" and pub.get_subscription_count() > 0
+        }
 
     def _on_image(self, msg: Image) -> None:
-        self._on_frame(msg, image.image_to_rgb, "image")
+        self._on_frame(msg, lambda m: image.image_to_rgb(m, self.limits.max_pixels), "image")
 
     def _on_compressed(self, msg: CompressedImage) -> None:
-        self._on_frame(msg, image.compressed_to_rgb, "image/compressed")
+        self._on_frame(msg, lambda m: image.compressed_to_rgb(m, self.limits.max_pixels), "image/compressed")
 
     def _on_frame(self, msg: Any, decode: Any, topic: str) -> None:
         self.stats.count("frames_in")
@@ -268,7 +300,7 @@ class InteractionNode(LifecycleNode):
     def _on_depth(self, msg: Image) -> None:
         self.stats.count("depth_in")
         try:
-            depth = image.depth_to_array(msg)
+            depth = image.depth_to_array(msg, self.limits.max_pixels)
         except ValueError as exc:
             self._warn("depth message", exc)
             return
@@ -282,7 +314,7 @@ class InteractionNode(LifecycleNode):
         self._on_query(msg, queries.from_point_stamped, "query_point_stamped")
 
     def _on_points(self, msg: PolygonStamped) -> None:
-        self._on_query(msg, queries.from_polygon_stamped, "query_points")
+        self._on_query(msg, lambda m: queries.from_polygon_stamped(m, self.limits.max_queries), "query_points")
 
     def _on_query(self, msg: Any, parse: Any, topic: str) -> None:
         self.stats.count("queries_in")
@@ -300,10 +332,16 @@ class InteractionNode(LifecycleNode):
                 self._active = query.points
             frame = self._frames.latest() if query.stamp is None else self._frames.find(query.stamp, tolerance)
             if frame is None and query.stamp is not None:
-                dropped = self._pending.add(PendingQuery(query.points, query.stamp, received + float(self._live("query_timeout")), received))
+                dropped = self._pending.add(
+                    PendingQuery(query.points, query.stamp, received + float(self._live("query_timeout")), received)
+                )
                 parked = True
         if dropped is not None:  # warned only now: _warn must never run under _lock
-            self._warn(topic, f"too many queries waiting for their images; dropped the one for stamp {dropped.stamp[0]}.{dropped.stamp[1]:09d}")
+            self._warn(
+                topic,
+                "too many queries waiting for their images; dropped the one for stamp "
+                f"{dropped.stamp[0]}.{dropped.stamp[1]:09d}",
+            )
         if parked:
             return
         if frame is None:
@@ -315,7 +353,10 @@ class InteractionNode(LifecycleNode):
         with self._lock:
             expired = self._pending.take_expired(time.monotonic())
         for q in expired:
-            self._warn("query", f"no image with stamp {q.stamp[0]}.{q.stamp[1]:09d} arrived within {self._live('query_timeout')} s")
+            self._warn(
+                "query",
+                f"no image with stamp {q.stamp[0]}.{q.stamp[1]:09d} arrived within {self._live('query_timeout')} s",
+            )
 
     def _submit(self, frame: Frame, points: np.ndarray, tracking: bool, received: float, topic: str) -> None:
         worker = self.worker
@@ -323,13 +364,18 @@ class InteractionNode(LifecycleNode):
             return
         if not tracking and not self._listeners():
             self.stats.count("queries_unheard")
-            self._log_throttled(f"{topic}: nobody subscribes to any output of {self.get_fully_qualified_name()}; the query is not answered")
+            self._log_throttled(
+                f"{topic}: nobody subscribes to any output of {self.get_fully_qualified_name()}; the query is not "
+                "answered"
+            )
             return
         worker.submit(Job(frame=frame, points=points, tracking=tracking, received=received))
 
     # ------------------------------------------------------------------ the service
 
-    def _on_request(self, request: QueryInteractions.Request, response: QueryInteractions.Response) -> QueryInteractions.Response:
+    def _on_request(
+        self, request: QueryInteractions.Request, response: QueryInteractions.Response
+    ) -> QueryInteractions.Response:
         """~/query: decode and check the request here, answer it on the worker, wait for that.
 
         Runs in its own callback group (one request at a time; the topics go on meanwhile). A bad
@@ -340,7 +386,7 @@ class InteractionNode(LifecycleNode):
         try:
             if worker is None:
                 raise ValueError("the node is not configured")
-            query = interaction_msgs.service_query(request)
+            query = interaction_msgs.service_query(request, self.limits)
         except ValueError as exc:
             return self._refuse(response, str(exc))
         reply = Reply(query)
@@ -404,7 +450,9 @@ class InteractionNode(LifecycleNode):
         model = {"device": str(predictor.device), "precision": predictor.precision}
         if reply is not None:
             response = QueryInteractions.Response(success=True, message="")
-            response.interactions = interaction_msgs.interaction_array(answer, job.frame.header, model, time.monotonic() - job.received)
+            response.interactions = interaction_msgs.interaction_array(
+                answer, job.frame.header, model, time.monotonic() - job.received
+            )
             response.masks = image.array_to_image(answer.labels, "mono8", job.frame.header, Image)
             reply.response = response
             reply.done.set()
@@ -429,7 +477,13 @@ class InteractionNode(LifecycleNode):
                 own = self._camera_infos.find(frame.stamp, tolerance)
                 latest = self._camera_infos.latest()
                 left = deadline - time.monotonic()
-                if own is not None or latest is None or intrinsics_fit(latest, width, height) or left <= 0 or self._releasing:
+                if (
+                    own is not None
+                    or latest is None
+                    or intrinsics_fit(latest, width, height)
+                    or left <= 0
+                    or self._releasing
+                ):
                     return own if own is not None else latest
                 self._camera_info_arrived.wait(left)
 
@@ -448,7 +502,9 @@ class InteractionNode(LifecycleNode):
         self._outputs[output].publish(msg)
         self.stats.count_published(output)
 
-    def _publish(self, answer: FrameAnswer, job: Job, predictor: Predictor, model: dict[str, str], listeners: set[str]) -> None:
+    def _publish(
+        self, answer: FrameAnswer, job: Job, predictor: Predictor, model: dict[str, str], listeners: set[str]
+    ) -> None:
         """Each output that has a subscriber, the small ones first; nothing else is computed."""
         header, rgb = job.frame.header, job.frame.rgb
         if "interactions" in listeners or "interactions_json" in listeners:
@@ -456,7 +512,10 @@ class InteractionNode(LifecycleNode):
             if "interactions" in listeners:
                 self._send("interactions", interaction_msgs.interaction_array(answer, header, model, latency))
             if "interactions_json" in listeners:
-                self._send("interactions_json", String(data=interactions.interactions_json(answer, header, model, latency_s=latency)))
+                self._send(
+                    "interactions_json",
+                    String(data=interactions.interactions_json(answer, header, model, latency_s=latency)),
+                )
         if "markers" in listeners:
             self._send("markers", markers.answer_to_markers(answer, header, float(self._live("marker_lifetime"))))
         if "evaluation" in listeners:
@@ -465,7 +524,9 @@ class InteractionNode(LifecycleNode):
             self._send("masks", image.array_to_image(answer.labels, "mono8", header, Image))
         if answer.depth.metric:
             if "depth_camera_info" in listeners:
-                self._send("depth_camera_info", camera_info.intrinsics_to_camera_info(answer.intrinsics, header, CameraInfo))
+                self._send(
+                    "depth_camera_info", camera_info.intrinsics_to_camera_info(answer.intrinsics, header, CameraInfo)
+                )
             if "depth" in listeners:
                 self._send("depth", image.array_to_image(answer.depth.metres, "32FC1", header, Image))
         if "depth_relative" in listeners:
@@ -474,12 +535,16 @@ class InteractionNode(LifecycleNode):
         if "affordance" in listeners:
             self._send("affordance", image.array_to_image(answer.affordance, "32FC1", header, Image))
         if "affordance_color" in listeners:
-            self._send("affordance_color", image.array_to_image(heat_overlay(rgb, answer.affordance), "bgr8", header, Image))
+            self._send(
+                "affordance_color", image.array_to_image(heat_overlay(rgb, answer.affordance), "bgr8", header, Image)
+            )
         if "overlay" in listeners or "overlay_compressed" in listeners:
             drawn = draw_overlay(rgb, answer.results, heat=answer.affordance, labels=answer.labels)
             if "overlay_compressed" in listeners:
                 quality = int(self._live("overlay_jpeg_quality"))
-                self._send("overlay_compressed", image.bgr_to_compressed(drawn, "jpeg", header, CompressedImage, quality))
+                self._send(
+                    "overlay_compressed", image.bgr_to_compressed(drawn, "jpeg", header, CompressedImage, quality)
+                )
             if "overlay" in listeners:
                 self._send("overlay", image.array_to_image(drawn, "bgr8", header, Image))
 
@@ -495,22 +560,44 @@ class InteractionNode(LifecycleNode):
         with self._lock:
             parked = len(self._pending)
         values = {
-            "frames in": s.frames_in, "depth images in": s.depth_in, "camera infos in": s.camera_info_in,
-            "frames processed": s.frames_processed, "frames dropped": c.frames_dropped, "frames unheard": s.frames_unheard,
+            "frames in": s.frames_in,
+            "depth images in": s.depth_in,
+            "camera infos in": s.camera_info_in,
+            "frames processed": s.frames_processed,
+            "frames dropped": c.frames_dropped,
+            "frames unheard": s.frames_unheard,
             "images encoded": s.images_encoded,
-            "queries in": s.queries_in, "queries answered": s.queries_answered, "queries dropped": c.queries_dropped,
+            "queries in": s.queries_in,
+            "queries answered": s.queries_answered,
+            "queries dropped": c.queries_dropped,
             "queries unheard": s.queries_unheard,
-            "requests in": s.requests_in, "requests answered": s.requests_answered, "requests refused": s.requests_refused,
-            "bad messages": s.bad_messages, "failed jobs": c.jobs_failed, "waiting": worker.pending(), "queries waiting for images": parked,
-            "inference running": "yes" if worker.busy else "no", "outputs subscribed": ", ".join(sorted(self._listeners())) or "none",
+            "requests in": s.requests_in,
+            "requests answered": s.requests_answered,
+            "requests refused": s.requests_refused,
+            "bad messages": s.bad_messages,
+            "failed jobs": c.jobs_failed,
+            "waiting": worker.pending(),
+            "queries waiting for images": parked,
+            "inference running": "yes" if worker.busy else "no",
+            "outputs subscribed": ", ".join(sorted(self._listeners())) or "none",
             **{f"published {name}": n for name, n in sorted(s.published_counts().items())},
-            "latency p50 s": "n/a" if p50 is None else f"{p50:.3f}", "latency p95 s": "n/a" if p95 is None else f"{p95:.3f}",
-            "inference p50 s": "n/a" if i50 is None else f"{i50:.3f}", "inference p95 s": "n/a" if i95 is None else f"{i95:.3f}",
-            "device": str(predictor.device), "precision": predictor.precision,
+            "latency p50 s": "n/a" if p50 is None else f"{p50:.3f}",
+            "latency p95 s": "n/a" if p95 is None else f"{p95:.3f}",
+            "inference p50 s": "n/a" if i50 is None else f"{i50:.3f}",
+            "inference p95 s": "n/a" if i95 is None else f"{i95:.3f}",
+            "device": str(predictor.device),
+            "precision": predictor.precision,
         }
         ok = c.jobs_failed == 0
         self._outputs["diagnostics"].publish(
-            diagnostics.status_array(self.get_clock().now().to_msg(), f"{self.get_fully_qualified_name()}: 3DOI inference", predictor.describe(), ok, "running", values)
+            diagnostics.status_array(
+                self.get_clock().now().to_msg(),
+                f"{self.get_fully_qualified_name()}: 3DOI inference",
+                predictor.describe(),
+                ok,
+                "running",
+                values,
+            )
         )
         self.get_logger().info(", ".join(f"{k} {v}" for k, v in values.items()))
 

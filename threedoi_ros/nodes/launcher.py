@@ -34,7 +34,10 @@ def executable_path(env: Mapping[str, str] | None = None, name: str = EXECUTABLE
             if not path.is_file():
                 raise FileNotFoundError(f"{path} does not exist: rebuild the package with colcon")
             return path
-    raise FileNotFoundError(f"package {PACKAGE} is not in the ament index (AMENT_PREFIX_PATH): build it with colcon and source install/setup.bash")
+    raise FileNotFoundError(
+        f"package {PACKAGE} is not in the ament index (AMENT_PREFIX_PATH): build it with colcon and source "
+        "install/setup.bash"
+    )
 
 
 def workspace_env(install: str | os.PathLike) -> dict[str, str]:
@@ -46,7 +49,9 @@ def workspace_env(install: str | os.PathLike) -> dict[str, str]:
     return dict(item.split("=", 1) for item in out.decode().split("\0") if "=" in item)
 
 
-def ros_arguments(parameters: Mapping[str, object], remappings: Mapping[str, str] | None = None, params_file: str | None = None) -> list[str]:
+def ros_arguments(
+    parameters: Mapping[str, object], remappings: Mapping[str, str] | None = None, params_file: str | None = None
+) -> list[str]:
     args = ["--ros-args"]
     if params_file:
         args += ["--params-file", params_file]
@@ -69,10 +74,24 @@ def _end_with_parent() -> None:
 class NodeProcess:
     """The node in a child process; its output is kept (the last lines) for error reports."""
 
-    def __init__(self, parameters: Mapping[str, object], remappings: Mapping[str, str] | None = None, env: Mapping[str, str] | None = None, params_file: str | None = None) -> None:
+    def __init__(
+        self,
+        parameters: Mapping[str, object],
+        remappings: Mapping[str, str] | None = None,
+        env: Mapping[str, str] | None = None,
+        params_file: str | None = None,
+    ) -> None:
         env = dict(env if env is not None else os.environ)
         cmd = [str(executable_path(env)), *ros_arguments(parameters, remappings, params_file)]
-        self.process = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, bufsize=1, preexec_fn=_end_with_parent)
+        self.process = subprocess.Popen(
+            cmd,
+            env=env,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+            bufsize=1,
+            preexec_fn=_end_with_parent,
+        )
         self._lines: deque[str] = deque(maxlen=2000)
         self._reader = threading.Thread(target=self._read, daemon=True)
         self._reader.start()

@@ -28,7 +28,9 @@ class NodeStats:
     bad_messages: int = 0
     published: dict = field(default_factory=dict)  # output name -> messages published
     latencies: deque = field(default_factory=lambda: deque(maxlen=WINDOW))
-    inferences: deque = field(default_factory=lambda: deque(maxlen=WINDOW))  # seconds in the model (encoding, prediction, lifting)
+    inferences: deque = field(
+        default_factory=lambda: deque(maxlen=WINDOW)
+    )  # seconds in the model (encoding, prediction, lifting)
     lock: threading.Lock = field(default_factory=threading.Lock)
 
     def count(self, name: str, n: int = 1) -> None:

@@ -35,7 +35,9 @@ def rewrite_bag(src: Path, dst: Path, edit: Edit, drop_topics: tuple[str, ...] =
         out = {}
         for conn in reader.connections:
             if conn.topic not in drop_topics:
-                out[conn.id] = writer.add_connection(conn.topic, conn.msgtype, typestore=TYPESTORE, offered_qos_profiles=conn.ext.offered_qos_profiles)
+                out[conn.id] = writer.add_connection(
+                    conn.topic, conn.msgtype, typestore=TYPESTORE, offered_qos_profiles=conn.ext.offered_qos_profiles
+                )
         for conn, log_time, data in reader.messages():
             if conn.id not in out:
                 continue
@@ -45,9 +47,18 @@ def rewrite_bag(src: Path, dst: Path, edit: Edit, drop_topics: tuple[str, ...] =
     return dst
 
 
-def threedoi(args: list[str], env: dict[str, str], timeout: float = 240.0, cwd: Path | None = None) -> subprocess.CompletedProcess:
+def threedoi(
+    args: list[str], env: dict[str, str], timeout: float = 240.0, cwd: Path | None = None
+) -> subprocess.CompletedProcess:
     """`threedoi ARGS` as its own process (what a user types), output captured."""
-    return subprocess.run([sys.executable, "-m", "threedoi_ros.cli", *args], env=env, capture_output=True, text=True, timeout=timeout, cwd=cwd)
+    return subprocess.run(
+        [sys.executable, "-m", "threedoi_ros.cli", *args],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        cwd=cwd,
+    )
 
 
 def plain_env() -> dict[str, str]:

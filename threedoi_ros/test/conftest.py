@@ -56,3 +56,12 @@ def vit_b_keys() -> list[tuple[str, tuple[int, ...]]]:
         key, shape = line.split("\t")
         rows.append((key, tuple(int(s) for s in shape.strip("()").split(",") if s.strip())))
     return rows
+
+
+@pytest.fixture
+def subnormal_floats() -> None:
+    """IEEE subnormals on this thread again: a Predictor flushes them to zero on the thread that
+    configures it (faster CPU inference), and Hypothesis refuses to draw floats in that state."""
+    import torch
+
+    torch.set_flush_denormal(False)

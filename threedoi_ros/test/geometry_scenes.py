@@ -62,7 +62,16 @@ def planar_part(intrinsics: Intrinsics, centre_m, across, down, width_m: float, 
     a, b = (hits - centre) @ across, (hits - centre) @ down
     inside = (np.abs(a) <= width_m / 2) & (np.abs(b) <= height_m / 2) & (t > 0)
     depth = np.where(inside, hits[:, 2], BACKGROUND_DEPTH_M).astype(np.float32)
-    return PlanarPart(intrinsics, inside.reshape(intrinsics.size), depth.reshape(intrinsics.size), centre, across, down, width_m, height_m)
+    return PlanarPart(
+        intrinsics,
+        inside.reshape(intrinsics.size),
+        depth.reshape(intrinsics.size),
+        centre,
+        across,
+        down,
+        width_m,
+        height_m,
+    )
 
 
 def door(intrinsics: Intrinsics | None = None, yaw_rad: float = 0.35) -> PlanarPart:
@@ -90,7 +99,9 @@ def noisy(part: PlanarPart, sigma_m: float, outlier_fraction: float, seed: int =
     return with_depth(part, depth)
 
 
-def rotate_about(point_m: np.ndarray, axis_point: np.ndarray, axis_direction: np.ndarray, angle_rad: float) -> np.ndarray:
+def rotate_about(
+    point_m: np.ndarray, axis_point: np.ndarray, axis_direction: np.ndarray, angle_rad: float
+) -> np.ndarray:
     """Rodrigues' formula, written out independently of the code under test."""
     k = axis_direction / np.linalg.norm(axis_direction)
     v = point_m - axis_point

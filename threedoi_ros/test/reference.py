@@ -65,6 +65,7 @@ def resize(img: np.ndarray, size: tuple[int, int]) -> np.ndarray:
 
 # ---------------------------------------------------------------- input
 
+
 def preprocess(rgb: np.ndarray) -> np.ndarray:
     """(H, W, 3) uint8 -> (3, 1024, 1024): normalise, resize to 768x1024, zero-pad the bottom."""
     x = rgb.astype(np.float64).transpose(2, 0, 1) / 255.0
@@ -79,6 +80,7 @@ def preprocess(rgb: np.ndarray) -> np.ndarray:
 
 
 # ---------------------------------------------------------------- image encoder
+
 
 def rel_bias(q: np.ndarray, rel_h: np.ndarray, rel_w: np.ndarray, h: int, w: int) -> np.ndarray:
     """(h*w, h*w) decomposed relative-position bias for one head; q is (h*w, C), unscaled."""
@@ -101,11 +103,11 @@ def vit_attention(x: np.ndarray, sd: dict, name: str, heads: int) -> np.ndarray:
     head_dim = c // heads
     out = np.zeros((h * w, c))
     for i in range(heads):
-        q = qkv[:, i * head_dim:(i + 1) * head_dim]
-        k = qkv[:, c + i * head_dim:c + (i + 1) * head_dim]
-        v = qkv[:, 2 * c + i * head_dim:2 * c + (i + 1) * head_dim]
+        q = qkv[:, i * head_dim : (i + 1) * head_dim]
+        k = qkv[:, c + i * head_dim : c + (i + 1) * head_dim]
+        v = qkv[:, 2 * c + i * head_dim : 2 * c + (i + 1) * head_dim]
         logits = (q / math.sqrt(head_dim)) @ k.T + rel_bias(q, sd[f"{name}.rel_pos_h"], sd[f"{name}.rel_pos_w"], h, w)
-        out[:, i * head_dim:(i + 1) * head_dim] = softmax(logits) @ v
+        out[:, i * head_dim : (i + 1) * head_dim] = softmax(logits) @ v
     return linear(out, sd, f"{name}.proj").reshape(h, w, c)
 
 
@@ -120,8 +122,10 @@ def vit_block(x: np.ndarray, sd: dict, name: str, heads: int, window: int) -> np
         attended = np.zeros_like(padded)
         for i in range(n):
             for j in range(n):
-                win = padded[i * window:(i + 1) * window, j * window:(j + 1) * window]
-                attended[i * window:(i + 1) * window, j * window:(j + 1) * window] = vit_attention(win, sd, f"{name}.attn", heads)
+                win = padded[i * window : (i + 1) * window, j * window : (j + 1) * window]
+                attended[i * window : (i + 1) * window, j * window : (j + 1) * window] = vit_attention(
+                    win, sd, f"{name}.attn", heads
+                )
         y = attended[:g, :g]
     else:
         y = vit_attention(y, sd, f"{name}.attn", heads)
@@ -139,11 +143,13 @@ def conv3x3(x: np.ndarray, weight: np.ndarray) -> np.ndarray:
     out = np.zeros((weight.shape[0], h, w))
     for dy in range(3):
         for dx in range(3):
-            out += np.einsum("oc,chw->ohw", weight[:, :, dy, dx], padded[:, dy:dy + h, dx:dx + w])
+            out += np.einsum("oc,chw->ohw", weight[:, :, dy, dx], padded[:, dy : dy + h, dx : dx + w])
     return out
 
 
-def image_encoder(image: np.ndarray, sd: dict, heads: int, global_blocks: tuple[int, ...], window: int = 14) -> np.ndarray:
+def image_encoder(
+    image: np.ndarray, sd: dict, heads: int, global_blocks: tuple[int, ...], window: int = 14
+) -> np.ndarray:
     """(3, 1024, 1024) -> (256, 64, 64)."""
     p = 16
     g = image.shape[1] // p
@@ -161,6 +167,7 @@ def image_encoder(image: np.ndarray, sd: dict, heads: int, global_blocks: tuple[
 
 # ---------------------------------------------------------------- prompts
 
+
 def fourier(coords: np.ndarray, gaussian: np.ndarray) -> np.ndarray:
     """(..., 2) in [0, 1] -> (..., 2F): [sin, cos] of 2 pi (2c - 1) G."""
     proj = 2.0 * math.pi * ((2.0 * coords - 1.0) @ gaussian)
@@ -171,7 +178,9 @@ def sparse_prompt(point: np.ndarray, sd: dict) -> np.ndarray:
     """A model-frame pixel (x, y) -> (2, 256): [encoded point + positive-point embedding, not-a-point]."""
     gaussian = sd["prompt_encoder.pe_layer.positional_encoding_gaussian_matrix"]
     enc = fourier((np.asarray(point, dtype=np.float64) + 0.5) / 1024.0, gaussian)
-    return np.stack([enc + sd["prompt_encoder.point_embeddings.1.weight"][0], sd["prompt_encoder.not_a_point_embed.weight"][0]])
+    return np.stack(
+        [enc + sd["prompt_encoder.point_embeddings.1.weight"][0], sd["prompt_encoder.not_a_point_embed.weight"][0]]
+    )
 
 
 def dense_positions(sd: dict) -> np.ndarray:
@@ -183,6 +192,7 @@ def dense_positions(sd: dict) -> np.ndarray:
 
 
 # ---------------------------------------------------------------- decoders
+
 
 def attention(q: np.ndarray, k: np.ndarray, v: np.ndarray, sd: dict, name: str, heads: int = 8) -> np.ndarray:
     qp, kp, vp = linear(q, sd, f"{name}.q_proj"), linear(k, sd, f"{name}.k_proj"), linear(v, sd, f"{name}.v_proj")
@@ -206,7 +216,9 @@ def mlp(x: np.ndarray, sd: dict, name: str, layers: int = 3) -> np.ndarray:
     return x
 
 
-def two_way(tokens: np.ndarray, image: np.ndarray, pos: np.ndarray, sd: dict, name: str) -> tuple[np.ndarray, np.ndarray]:
+def two_way(
+    tokens: np.ndarray, image: np.ndarray, pos: np.ndarray, sd: dict, name: str
+) -> tuple[np.ndarray, np.ndarray]:
     queries, keys = tokens, image
     for layer in range(2):
         n = f"{name}.layers.{layer}"
@@ -216,10 +228,18 @@ def two_way(tokens: np.ndarray, image: np.ndarray, pos: np.ndarray, sd: dict, na
             q = queries + tokens
             queries = queries + attention(q, q, queries, sd, f"{n}.self_attn")
         queries = norm(queries, sd, f"{n}.norm1")
-        queries = norm(queries + attention(queries + tokens, keys + pos, keys, sd, f"{n}.cross_attn_token_to_image"), sd, f"{n}.norm2")
+        queries = norm(
+            queries + attention(queries + tokens, keys + pos, keys, sd, f"{n}.cross_attn_token_to_image"),
+            sd,
+            f"{n}.norm2",
+        )
         hidden = relu(linear(queries, sd, f"{n}.mlp.lin1"))
         queries = norm(queries + linear(hidden, sd, f"{n}.mlp.lin2"), sd, f"{n}.norm3")
-        keys = norm(keys + attention(keys + pos, queries + tokens, queries, sd, f"{n}.cross_attn_image_to_token"), sd, f"{n}.norm4")
+        keys = norm(
+            keys + attention(keys + pos, queries + tokens, queries, sd, f"{n}.cross_attn_image_to_token"),
+            sd,
+            f"{n}.norm4",
+        )
     queries = queries + attention(queries + tokens, keys + pos, keys, sd, f"{name}.final_attn_token_to_image")
     return norm(queries, sd, f"{name}.norm_final_attn"), keys
 
@@ -231,7 +251,9 @@ def conv_transpose2(x: np.ndarray, weight: np.ndarray, bias: np.ndarray) -> np.n
     return out.reshape(weight.shape[1], 2 * h, 2 * w) + bias[:, None, None]
 
 
-def mask_decoder(embedding: np.ndarray, prompt: np.ndarray, dense: np.ndarray, sd: dict, name: str, heads: tuple[str, ...] = ()) -> tuple[np.ndarray, dict]:
+def mask_decoder(
+    embedding: np.ndarray, prompt: np.ndarray, dense: np.ndarray, sd: dict, name: str, heads: tuple[str, ...] = ()
+) -> tuple[np.ndarray, dict]:
     """embedding (256, 64, 64), prompt (2, 256), dense (256,) or (256, 64, 64) -> (256, 256) logits, head outputs."""
     tokens = np.concatenate([sd[f"{name}.iou_token.weight"], sd[f"{name}.mask_tokens.weight"], prompt])
     image = (embedding + (dense[:, None, None] if dense.ndim == 1 else dense)).reshape(256, -1).T
@@ -260,11 +282,20 @@ def forward(rgb: np.ndarray, points: np.ndarray, sd: dict, heads: int, global_bl
     no_mask = sd["prompt_encoder.no_mask_embed.weight"][0]
     for point in points:
         prompt = sparse_prompt(point, sd)
-        mask_low, props = mask_decoder(embedding, prompt, no_mask, sd, "mask_decoder", ("movable_embed", "rigid_embed", "kinematic_embed", "action_embed", "axis_embed"))
+        mask_low, props = mask_decoder(
+            embedding,
+            prompt,
+            no_mask,
+            sd,
+            "mask_decoder",
+            ("movable_embed", "rigid_embed", "kinematic_embed", "action_embed", "axis_embed"),
+        )
         aff_low, _ = mask_decoder(embedding, prompt, no_mask, sd, "affordance_decoder")
-        out["queries"].append({
-            "mask_logits": to_model_frame(mask_low, (768, 1024)),
-            "affordance": 1.0 / (1.0 + np.exp(-to_model_frame(aff_low, (192, 256)))),
-            **props,
-        })
+        out["queries"].append(
+            {
+                "mask_logits": to_model_frame(mask_low, (768, 1024)),
+                "affordance": 1.0 / (1.0 + np.exp(-to_model_frame(aff_low, (192, 256)))),
+                **props,
+            }
+        )
     return out

@@ -5,12 +5,14 @@ from __future__ import annotations
 import pytest
 import torch
 
+from threedoi_ros.inference.runtime import configure, cpu_has_amx_bf16
 from threedoi_ros.network import attention
 from threedoi_ros.network.attention import amx as amx_attention
 from threedoi_ros.network.attention.bias import rel_pos_terms
-from threedoi_ros.inference.runtime import configure, cpu_has_amx_bf16
 
-needs_kernel = pytest.mark.skipif(not amx_attention.available(), reason=f"AMX attention kernel {amx_attention.status()}")
+needs_kernel = pytest.mark.skipif(
+    not amx_attention.available(), reason=f"AMX attention kernel {amx_attention.status()}"
+)
 
 
 def test_kernel_is_built_and_loaded_where_the_cpu_has_amx():
@@ -23,7 +25,9 @@ def test_kernel_is_built_and_loaded_where_the_cpu_has_amx():
         assert "torch's fused kernel (AMX kernel not " in configure("cpu", "bf16").describe()
 
 
-def _inputs(batch: int, heads: int, dim: int, grid: tuple[int, int], queries: tuple[int, int], scale: float = 1.5, seed: int = 0):
+def _inputs(
+    batch: int, heads: int, dim: int, grid: tuple[int, int], queries: tuple[int, int], scale: float = 1.5, seed: int = 0
+):
     """bf16 q, k, v as views of one projection (token-major, as the encoder has them), q on the
     top-left `queries` of the key grid, and their bias factors."""
     torch.manual_seed(seed)
@@ -45,7 +49,13 @@ def _softmax_in_float64(q, k, v, rel_h, rel_w):
 @needs_kernel
 @pytest.mark.parametrize(
     "batch, heads, dim, grid, queries",
-    [(1, 12, 64, (64, 64), (64, 64)), (4, 3, 64, (14, 14), (14, 14)), (2, 2, 64, (14, 14), (8, 14)), (2, 3, 32, (6, 10), (5, 3)), (1, 2, 96, (4, 4), (4, 4))],
+    [
+        (1, 12, 64, (64, 64), (64, 64)),
+        (4, 3, 64, (14, 14), (14, 14)),
+        (2, 2, 64, (14, 14), (8, 14)),
+        (2, 3, 32, (6, 10), (5, 3)),
+        (1, 2, 96, (4, 4), (4, 4)),
+    ],
     ids=["global ViT-B", "windows", "filled part of windows", "key steps and query blocks cut short", "head of 96"],
 )
 def test_kernel_equals_the_softmax_with_the_bias_written_out(batch, heads, dim, grid, queries):
@@ -81,7 +91,9 @@ def test_kernel_rescales_when_a_later_key_raises_the_maximum():
 
 @needs_kernel
 @pytest.mark.parametrize(
-    "start, jump", [(0.0, 50.0), (0.0, 100.0), (-200.0, 0.0)], ids=["reference raised after the step", "step exponentiated again", "far below 0"]
+    "start, jump",
+    [(0.0, 50.0), (0.0, 100.0), (-200.0, 0.0)],
+    ids=["reference raised after the step", "step exponentiated again", "far below 0"],
 )
 def test_kernel_follows_logits_that_jump_at_every_step(start, jump):
     """Logits that rise by `jump` nats (72 or 144 in log2 units) from one step of 128 keys to the

@@ -11,9 +11,9 @@ import cv2
 import numpy as np
 import pytest
 
-from threedoi_ros.render.animation import fill_part, render_motion, render_still, save_animation
 from threedoi_ros.cli import main
 from threedoi_ros.geometry import Intrinsics, LiftSettings, lift_interaction, lift_result, metric_depth
+from threedoi_ros.render.animation import fill_part, render_motion, render_still, save_animation
 
 from conftest import PHOTOS
 from geometry_scenes import planar_part, rotate_about
@@ -61,8 +61,15 @@ def test_door_frames_swing_the_door_as_the_geometry_says():
     part = small_door()
     rgb = scene_image(part)
     handle = part.pixel(part.point(0.4, 0.0))
-    lifted = lift_interaction(part.mask, part.depth_m, K, "rotation", affordance=part.affordance_at(handle),
-                              axis_segment_px=part.hinge_segment_px(), settings=LiftSettings(steps=6, max_rotation_rad=1.0))
+    lifted = lift_interaction(
+        part.mask,
+        part.depth_m,
+        K,
+        "rotation",
+        affordance=part.affordance_at(handle),
+        axis_segment_px=part.hinge_segment_px(),
+        settings=LiftSettings(steps=6, max_rotation_rad=1.0),
+    )
     frames = render_motion(rgb, part.mask, lifted, K)
     assert len(frames) == 6 and all(f.shape == (480, 640, 3) and f.dtype == np.uint8 for f in frames)
 
@@ -148,6 +155,7 @@ def test_save_gif_and_mp4_with_the_frame_count(tmp_path):
 
 # --- `threedoi animate` end to end ----------------------------------------------------------------
 
+
 @pytest.fixture(scope="module")
 def tiny_answers(tiny_predictor, photos) -> dict:
     """The tiny model on the photo, once: the answers at the points the tests click, and its depth."""
@@ -178,9 +186,28 @@ def test_cli_animates_a_real_photo(tmp_path, tiny_checkpoint, tiny_answers, suff
     assert count == 4, "the tiny weights no longer answer a moving part at (100, 100)"
     out, frames_dir = tmp_path / f"anim{suffix}", tmp_path / "frames"
     proc = subprocess.run(
-        [THREEDOI, "animate", str(PHOTO), "--point", "100,100", "--checkpoint", str(tiny_checkpoint), "--precision", "fp32",
-         "--out", str(out), "--steps", "4", "--depth", str(depth_png), "--frames-dir", str(frames_dir)],
-        capture_output=True, text=True, timeout=300,
+        [
+            THREEDOI,
+            "animate",
+            str(PHOTO),
+            "--point",
+            "100,100",
+            "--checkpoint",
+            str(tiny_checkpoint),
+            "--precision",
+            "fp32",
+            "--out",
+            str(out),
+            "--steps",
+            "4",
+            "--depth",
+            str(depth_png),
+            "--frames-dir",
+            str(frames_dir),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
     )
     assert proc.returncode == 0, proc.stderr
     assert f"wrote {out} (4 frames)" in proc.stdout and "depth: sensor fit, scale 0.500 m, shift 2.500 m" in proc.stdout
@@ -204,8 +231,22 @@ def test_cli_fixture_answer_is_one_frame_that_says_so(tmp_path, tiny_checkpoint,
     _, count = expected_frames(result, tiny_answers["relative"], millimetres, Intrinsics.default(1280, 720), 10)
     assert result.movable.label == "fixture" and count == 1
     out = tmp_path / "still.gif"
-    code = main(["animate", str(PHOTO), "--point", "100,360", "--checkpoint", str(tiny_checkpoint), "--precision", "fp32",
-                 "--out", str(out), "--frames-dir", str(tmp_path / "f")])
+    code = main(
+        [
+            "animate",
+            str(PHOTO),
+            "--point",
+            "100,360",
+            "--checkpoint",
+            str(tiny_checkpoint),
+            "--precision",
+            "fp32",
+            "--out",
+            str(out),
+            "--frames-dir",
+            str(tmp_path / "f"),
+        ]
+    )
     printed = capsys.readouterr().out
     assert code == 0 and "fixture: the part does not move" in printed and f"wrote {out} (1 frame)" in printed
     ok, animation = cv2.imreadanimation(str(out))
@@ -213,21 +254,43 @@ def test_cli_fixture_answer_is_one_frame_that_says_so(tmp_path, tiny_checkpoint,
     assert [p.name for p in (tmp_path / "f").iterdir()] == ["frame_000.png"]
 
 
-def test_cli_flagged_answer_with_camera_info_is_one_frame_with_the_reason(tmp_path, tiny_checkpoint, tiny_answers, capsys):
+def test_cli_flagged_answer_with_camera_info_is_one_frame_with_the_reason(
+    tmp_path, tiny_checkpoint, tiny_answers, capsys
+):
     # 1920x1080 calibration used on the 1280x720 photo: scaled, same aspect. With the prior depth the
     # tiny model's random surface is seen edge-on, which the frame must say rather than animate.
     yaml_path = tmp_path / "cam.yaml"
-    yaml_path.write_text("image_width: 1920\nimage_height: 1080\ncamera_matrix:\n  rows: 3\n  cols: 3\n"
-                         "  data: [1400.0, 0.0, 960.0, 0.0, 1400.0, 540.0, 0.0, 0.0, 1.0]\n")
+    yaml_path.write_text(
+        "image_width: 1920\nimage_height: 1080\ncamera_matrix:\n  rows: 3\n  cols: 3\n"
+        "  data: [1400.0, 0.0, 960.0, 0.0, 1400.0, 540.0, 0.0, 0.0, 1.0]\n"
+    )
     intrinsics = Intrinsics.from_yaml(yaml_path).scaled(1280, 720)
     lifted, count = expected_frames(tiny_answers["moving"], tiny_answers["relative"], None, intrinsics, 10)
     assert count == 1 and lifted.reason
     out = tmp_path / "flagged.mp4"
-    code = main(["animate", str(PHOTO), "--point", "100,100", "--checkpoint", str(tiny_checkpoint), "--precision", "fp32",
-                 "--out", str(out), "--camera-info", str(yaml_path)])
+    code = main(
+        [
+            "animate",
+            str(PHOTO),
+            "--point",
+            "100,100",
+            "--checkpoint",
+            str(tiny_checkpoint),
+            "--precision",
+            "fp32",
+            "--out",
+            str(out),
+            "--camera-info",
+            str(yaml_path),
+        ]
+    )
     printed = capsys.readouterr().out
     # the reason's number (an angle) is compared loosely: torch's thread settings may move its last digit
-    assert code == 0 and f"no motion: {lifted.reason.split(' (')[0]}" in printed and "fx 933.3 fy 933.3 px (camera info)" in printed
+    assert (
+        code == 0
+        and f"no motion: {lifted.reason.split(' (')[0]}" in printed
+        and "fx 933.3 fy 933.3 px (camera info)" in printed
+    )
     assert int(cv2.VideoCapture(str(out)).get(cv2.CAP_PROP_FRAME_COUNT)) == 1
 
 
@@ -237,7 +300,10 @@ def _bad_inputs(tmp_path: Path) -> list[tuple[list[str], str]]:
     eight_bit = tmp_path / "eight.png"
     cv2.imwrite(str(eight_bit), np.ones((720, 1280), np.uint8))
     square_cam = tmp_path / "square.yaml"
-    square_cam.write_text("image_width: 640\nimage_height: 640\ncamera_matrix: {rows: 3, cols: 3, data: [500, 0, 320, 0, 500, 320, 0, 0, 1]}\n")
+    square_cam.write_text(
+        "image_width: 640\nimage_height: 640\ncamera_matrix: "
+        "{rows: 3, cols: 3, data: [500, 0, 320, 0, 500, 320, 0, 0, 1]}\n"
+    )
     photo = str(PHOTO)
     return [
         (["missing.jpg", "--point", "1,1"], "no such image file"),
@@ -261,19 +327,38 @@ def test_cli_bad_input_exits_1_with_one_line_and_writes_nothing(tmp_path, tiny_c
         assert code == 1, args
         assert err.count("\n") == 1 and needle in err and err.startswith("threedoi animate: error:"), (args, err)
         assert not out.exists()
-    code = main(["animate", str(PHOTO), "--point", "1,1", "--checkpoint", str(tiny_checkpoint), "--out", str(tmp_path / "x.avi")])
+    code = main(
+        [
+            "animate",
+            str(PHOTO),
+            "--point",
+            "1,1",
+            "--checkpoint",
+            str(tiny_checkpoint),
+            "--out",
+            str(tmp_path / "x.avi"),
+        ]
+    )
     assert code == 1 and "must end in .gif or .mp4" in capsys.readouterr().err
 
 
 def test_cli_bad_checkpoint_and_usage_errors(tmp_path):
     bad = tmp_path / "bad.pth"
     bad.write_bytes(b"not a checkpoint")
-    proc = subprocess.run([THREEDOI, "animate", str(PHOTO), "--point", "1,1", "--checkpoint", str(bad), "--out", str(tmp_path / "a.gif")],
-                          capture_output=True, text=True, timeout=300)
+    proc = subprocess.run(
+        [THREEDOI, "animate", str(PHOTO), "--point", "1,1", "--checkpoint", str(bad), "--out", str(tmp_path / "a.gif")],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert proc.returncode == 1 and proc.stderr.count("\n") == 1 and "Traceback" not in proc.stderr
     assert not (tmp_path / "a.gif").exists()
-    usage = subprocess.run([THREEDOI, "animate", str(PHOTO), "--point", "1;1", "--checkpoint", str(bad), "--out", "a.gif"],
-                           capture_output=True, text=True, timeout=300)
+    usage = subprocess.run(
+        [THREEDOI, "animate", str(PHOTO), "--point", "1;1", "--checkpoint", str(bad), "--out", "a.gif"],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert usage.returncode == 2 and "expected X,Y" in usage.stderr
 
 

@@ -1,4 +1,4 @@
-"""Files of any content where a checkpoint, an annotation file, an image or a depth image is
+"""Files of any content where a checkpoint, an annotation file, an image, a depth image or a bag is
 expected: random bytes, text, a zip of something else, a valid file truncated at every few bytes.
 Each gets the package's own error, one line naming the file; never another exception type."""
 
@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import io
 import pickle
+import shutil
 import subprocess
 import sys
 import zipfile
@@ -17,10 +18,14 @@ import numpy as np
 import pytest
 import torch
 
+from bags.bagfile import BagError
+from bags.inputs import frame_pixels, read_input_bag
+from bags.pack import pack_split
 from threedoi_ros.checkpoint import CheckpointError, read_state_dict
 from threedoi_ros.dataset.layout import annotation_path, load_split
 from threedoi_ros.io.images import ImageFileError, read_depth_file, read_rgb
 
+from bag_helpers import demo_root
 from conftest import PHOTOS
 
 
@@ -134,3 +139,30 @@ def test_bad_depth_files_are_refused_in_one_line_naming_the_file(tmp_path):
 
 def test_bad_image_files_are_refused_in_one_line_naming_the_file(tmp_path):
     assert _check(read_rgb, ImageFileError, tmp_path, "photo.jpg", PHOTOS[0].read_bytes()) > 40
+
+
+def _read_whole_bag(path: Path) -> None:
+    inputs = read_input_bag(path)
+    for _ in frame_pixels(inputs, {f.stamp for f in inputs.frames}):
+        pass
+
+
+def test_bad_bag_files_are_refused_in_one_line_naming_the_bag(tmp_path):
+    """The bag's MCAP file, then its metadata.yaml, replaced by each bad content in turn."""
+    good = pack_split(load_split(demo_root(tmp_path / "data"), "whirl", "test"), tmp_path / "good").path
+    _read_whole_bag(good)
+    for member in ("*.mcap", "metadata.yaml"):
+        bag = tmp_path / f"bad_{member.strip('*.')}"
+        shutil.copytree(good, bag)
+        (target,) = bag.glob(member)
+        count = 0
+        for label, data in _corpus((good / target.name).read_bytes()):
+            target.write_bytes(data)
+            try:
+                _read_whole_bag(bag)
+            except BagError as exc:
+                _one_line_naming(exc, bag)
+            else:
+                raise AssertionError(f"{target.name} {label}: accepted")
+            count += 1
+        assert count > 40

@@ -11,12 +11,13 @@ from pathlib import Path
 import pytest
 from rosbags.rosbag2 import Reader
 
-from bag_helpers import demo_root, plain_env, rewrite_bag, threedoi
 from bags import topics
 from bags.bagfile import BagError
 from bags.inputs import read_input_bag
 from bags.pack import pack_split
 from threedoi_ros.dataset import load_split
+
+from bag_helpers import demo_root, plain_env, rewrite_bag, threedoi
 
 
 @pytest.fixture(scope="module")
@@ -37,8 +38,12 @@ def shortened(good: Path, dest: Path) -> Path:
     """The last query points dropped, metadata.yaml still counting them (a recording cut short)."""
     with Reader(good) as reader:
         final = max(t for c, t, _ in reader.messages() if c.topic == topics.QUERY_POINTS)
-    rewrite_bag(good, dest, lambda topic, msg, log_time: None if (topic, log_time) == (topics.QUERY_POINTS, final) else msg)
-    (dest / "metadata.yaml").write_text((good / "metadata.yaml").read_text().replace(f"{good.name}.mcap", f"{dest.name}.mcap"))
+    rewrite_bag(
+        good, dest, lambda topic, msg, log_time: None if (topic, log_time) == (topics.QUERY_POINTS, final) else msg
+    )
+    (dest / "metadata.yaml").write_text(
+        (good / "metadata.yaml").read_text().replace(f"{good.name}.mcap", f"{dest.name}.mcap")
+    )
     return dest
 
 
@@ -55,12 +60,30 @@ def broken_bags(good: Path, tmp: Path) -> dict[str, tuple[Path, str]]:
     """name -> (bag, what the error must say)."""
     return {
         "truncated": (truncated(good, tmp / "truncated"), "truncated or corrupt"),
-        "cut short": (shortened(good, tmp / "short"), f"metadata.yaml lists 2 messages on {topics.QUERY_POINTS} but the bag holds 1: it is truncated"),
-        "no query points": (rewrite_bag(good, tmp / "no_queries", lambda t, m, lt: m, drop_topics=(topics.QUERY_POINTS,)), f"missing topic {topics.QUERY_POINTS}"),
-        "no ground truth": (rewrite_bag(good, tmp / "no_truth", lambda t, m, lt: m, drop_topics=(topics.GROUND_TRUTH,)), f"missing topic {topics.GROUND_TRUTH}: its description says"),
-        "no image": (rewrite_bag(good, tmp / "no_image", lambda t, m, lt: m, drop_topics=(topics.IMAGE,)), "neither of the image topics"),
-        "corrupt json": (rewrite_bag(good, tmp / "bad_json", corrupt_truth('{"schema": "threedoi_ros/ground_truth", "ver')), "is corrupt: not valid JSON"),
-        "wrong schema": (rewrite_bag(good, tmp / "bad_schema", corrupt_truth('{"schema": "threedoi_ros/ground_truth"}')), "is corrupt: not a threedoi_ros/ground_truth v1 document"),
+        "cut short": (
+            shortened(good, tmp / "short"),
+            f"metadata.yaml lists 2 messages on {topics.QUERY_POINTS} but the bag holds 1: it is truncated",
+        ),
+        "no query points": (
+            rewrite_bag(good, tmp / "no_queries", lambda t, m, lt: m, drop_topics=(topics.QUERY_POINTS,)),
+            f"missing topic {topics.QUERY_POINTS}",
+        ),
+        "no ground truth": (
+            rewrite_bag(good, tmp / "no_truth", lambda t, m, lt: m, drop_topics=(topics.GROUND_TRUTH,)),
+            f"missing topic {topics.GROUND_TRUTH}: its description says",
+        ),
+        "no image": (
+            rewrite_bag(good, tmp / "no_image", lambda t, m, lt: m, drop_topics=(topics.IMAGE,)),
+            "neither of the image topics",
+        ),
+        "corrupt json": (
+            rewrite_bag(good, tmp / "bad_json", corrupt_truth('{"schema": "threedoi_ros/ground_truth", "ver')),
+            "is corrupt: not valid JSON",
+        ),
+        "wrong schema": (
+            rewrite_bag(good, tmp / "bad_schema", corrupt_truth('{"schema": "threedoi_ros/ground_truth"}')),
+            "is corrupt: not a threedoi_ros/ground_truth v1 document",
+        ),
     }
 
 
@@ -74,7 +97,9 @@ def test_the_good_bag_reads(good):
     assert [f.name for f in bag.frames] == ["dishwasher_000000.png", "oven_000000.png"]
 
 
-@pytest.mark.parametrize("case", ["truncated", "cut short", "no query points", "no ground truth", "no image", "corrupt json", "wrong schema"])
+@pytest.mark.parametrize(
+    "case", ["truncated", "cut short", "no query points", "no ground truth", "no image", "corrupt json", "wrong schema"]
+)
 def test_a_broken_bag_is_refused_with_its_reason(broken, case):
     bag, reason = broken[case]
     with pytest.raises(BagError) as refused:
@@ -119,7 +144,10 @@ def test_score_refuses_a_truncated_recording(broken, good, tmp_path):
 
 
 def test_eval_refuses_a_missing_checkpoint_before_starting_anything(good, tmp_path):
-    done = threedoi(["bag", "eval", str(good), "--checkpoint", str(tmp_path / "none.pth"), "--out", str(tmp_path / "out")], plain_env())
+    done = threedoi(
+        ["bag", "eval", str(good), "--checkpoint", str(tmp_path / "none.pth"), "--out", str(tmp_path / "out")],
+        plain_env(),
+    )
     assert done.returncode == 1
     (line,) = done.stderr.strip().splitlines()
     assert "none.pth is not a file" in line and not (tmp_path / "out").exists()

@@ -18,7 +18,6 @@ from mcap.reader import make_reader
 from mcap_ros2.decoder import DecoderFactory
 from rosbags.highlevel import AnyReader
 
-from bag_helpers import DATA, TYPESTORE, demo_root, plain_env, threedoi
 from bags import topics
 from bags.bagfile import BagError
 from bags.content import parse_description
@@ -26,8 +25,17 @@ from bags.pack import START_NS, PackRefused, pack_images, pack_split
 from threedoi_ros.dataset import load_split, parse_entry
 from threedoi_ros.geometry import Intrinsics
 
+from bag_helpers import DATA, TYPESTORE, demo_root, plain_env, threedoi
+
 INTERVAL_S = 0.5
-FRAME_OFFSETS = {topics.CAMERA_INFO: 0, topics.IMAGE: 1, topics.COMPRESSED_IMAGE: 1, topics.DEPTH_GROUND_TRUTH: 2, topics.GROUND_TRUTH: 3, topics.QUERY_POINTS: 4}
+FRAME_OFFSETS = {
+    topics.CAMERA_INFO: 0,
+    topics.IMAGE: 1,
+    topics.COMPRESSED_IMAGE: 1,
+    topics.DEPTH_GROUND_TRUTH: 2,
+    topics.GROUND_TRUTH: 3,
+    topics.QUERY_POINTS: 4,
+}
 
 
 @pytest.fixture(scope="module")
@@ -55,7 +63,10 @@ def mcap_messages(bag: Path) -> list[tuple[str, int, object]]:
     (path,) = bag.glob("*.mcap")
     with open(path, "rb") as f:
         reader = make_reader(f, decoder_factories=[DecoderFactory()])
-        return [(channel.topic, message.log_time, decoded) for _, channel, message, decoded in reader.iter_decoded_messages(log_time_order=True)]
+        return [
+            (channel.topic, message.log_time, decoded)
+            for _, channel, message, decoded in reader.iter_decoded_messages(log_time_order=True)
+        ]
 
 
 READERS = {"rosbags": rosbags_messages, "mcap": mcap_messages}
@@ -80,15 +91,27 @@ def check_frame(frame_msgs: dict[str, object], image, index: int, compressed: bo
         assert msg.format == ("png" if image.path.suffix == ".png" else "jpeg")
     else:
         msg = frame_msgs[topics.IMAGE]
-        assert (msg.encoding, msg.height, msg.width, msg.step, msg.is_bigendian) == ("rgb8", height, width, 3 * width, 0)
+        assert (msg.encoding, msg.height, msg.width, msg.step, msg.is_bigendian) == (
+            "rgb8",
+            height,
+            width,
+            3 * width,
+            0,
+        )
         assert as_bytes(msg.data) == rgb.tobytes()
 
     depth = image.read_depth()
     info = frame_msgs[topics.CAMERA_INFO]
-    expected = Intrinsics.default(width, height, hfov_rad=depth.fov_rad) if depth is not None else Intrinsics.default(width, height)
+    expected = (
+        Intrinsics.default(width, height, hfov_rad=depth.fov_rad)
+        if depth is not None
+        else Intrinsics.default(width, height)
+    )
     assert (info.width, info.height, info.distortion_model) == (width, height, "plumb_bob")
     np.testing.assert_allclose(np.asarray(info.k), [expected.fx, 0, expected.cx, 0, expected.fy, expected.cy, 0, 0, 1])
-    np.testing.assert_allclose(np.asarray(info.p), [expected.fx, 0, expected.cx, 0, 0, expected.fy, expected.cy, 0, 0, 0, 1, 0])
+    np.testing.assert_allclose(
+        np.asarray(info.p), [expected.fx, 0, expected.cx, 0, 0, expected.fy, expected.cy, 0, 0, 0, 1, 0]
+    )
     np.testing.assert_allclose(np.asarray(info.d), 0)
 
     points = [(p.x, p.y) for p in frame_msgs[topics.QUERY_POINTS].polygon.points]
@@ -100,7 +123,12 @@ def check_frame(frame_msgs: dict[str, object], image, index: int, compressed: bo
 
     doc = json.loads(frame_msgs[topics.GROUND_TRUTH].data)
     assert parse_entry(doc, 0) == image.annotation
-    assert (doc["index"], doc["dataset"], doc["split"], doc["image"]) == (index, "3doi_v1", "test", {"width": width, "height": height})
+    assert (doc["index"], doc["dataset"], doc["split"], doc["image"]) == (
+        index,
+        "3doi_v1",
+        "test",
+        {"width": width, "height": height},
+    )
     assert doc["stamp"] == {"sec": stamp_ns // 10**9, "nanosec": stamp_ns % 10**9}
     assert doc["camera"] == ("point_info" if depth is not None else "default")
     assert doc["depth"] == (depth is not None)
@@ -127,7 +155,13 @@ def test_every_message_round_trips(root, bags, reader, kind):
     *frame_part, (last_topic, last_time, last_msg) = messages
     assert last_topic == topics.DESCRIPTION and last_time == START_NS + len(split.images) * int(INTERVAL_S * 1e9)
     description = parse_description(last_msg.data)
-    assert (description.dataset, description.split, description.frames, description.skipped, description.ground_truth) == ("3doi_v1", "test", 6, (), True)
+    assert (
+        description.dataset,
+        description.split,
+        description.frames,
+        description.skipped,
+        description.ground_truth,
+    ) == ("3doi_v1", "test", 6, (), True)
 
     frames: dict[int, dict[str, object]] = {}
     for topic, log_time, msg in frame_part:
@@ -137,7 +171,9 @@ def test_every_message_round_trips(root, bags, reader, kind):
         frames[index][topic] = msg
     assert sorted(frames) == list(range(len(split.images)))
     for index, image in enumerate(split.images):
-        expected = {topics.CAMERA_INFO, image_topic, topics.QUERY_POINTS, topics.GROUND_TRUTH} | ({topics.DEPTH_GROUND_TRUTH} if image.depth_files else set())
+        expected = {topics.CAMERA_INFO, image_topic, topics.QUERY_POINTS, topics.GROUND_TRUTH} | (
+            {topics.DEPTH_GROUND_TRUTH} if image.depth_files else set()
+        )
         assert set(frames[index]) == expected, image.name
         check_frame(frames[index], image, index, compressed=kind == "compressed")
 
@@ -149,7 +185,12 @@ def test_metadata_is_what_ros2_bag_info_reads(bags):
     assert info["relative_file_paths"] == ["raw.mcap"] and (bag / "raw.mcap").is_file()
     counts = {t["topic_metadata"]["name"]: t["message_count"] for t in info["topics_with_message_count"]}
     assert counts == {
-        topics.CAMERA_INFO: 6, topics.IMAGE: 6, topics.QUERY_POINTS: 6, topics.GROUND_TRUTH: 6, topics.DEPTH_GROUND_TRUTH: 2, topics.DESCRIPTION: 1,
+        topics.CAMERA_INFO: 6,
+        topics.IMAGE: 6,
+        topics.QUERY_POINTS: 6,
+        topics.GROUND_TRUTH: 6,
+        topics.DEPTH_GROUND_TRUTH: 2,
+        topics.DESCRIPTION: 1,
     }
     assert info["message_count"] == sum(counts.values()) == info["files"][0]["message_count"]
     assert info["starting_time"]["nanoseconds_since_epoch"] == START_NS
@@ -161,7 +202,17 @@ def test_metadata_is_what_ros2_bag_info_reads(bags):
         (qos,) = meta["offered_qos_profiles"]  # v9 stores a list of mappings (v8 a YAML string)
         assert qos["reliability"] == "reliable" and qos["history"] == "keep_last"
         assert qos["durability"] == ("transient_local" if meta["name"] == topics.DESCRIPTION else "volatile")
-        assert set(qos) == {"history", "depth", "reliability", "durability", "deadline", "lifespan", "liveliness", "liveliness_lease_duration", "avoid_ros_namespace_conventions"}
+        assert set(qos) == {
+            "history",
+            "depth",
+            "reliability",
+            "durability",
+            "deadline",
+            "lifespan",
+            "liveliness",
+            "liveliness_lease_duration",
+            "avoid_ros_namespace_conventions",
+        }
 
 
 def test_mcap_has_the_ros2_profile_schemas_qos_and_message_indexes(bags):
@@ -171,11 +222,18 @@ def test_mcap_has_the_ros2_profile_schemas_qos_and_message_indexes(bags):
         assert reader.get_header().profile == "ros2"
         summary = reader.get_summary()
         assert summary.statistics.message_count == 27
-        assert {s.name: s.encoding for s in summary.schemas.values()} == {topics.TYPES[c.topic]: "ros2msg" for c in summary.channels.values()}
+        assert {s.name: s.encoding for s in summary.schemas.values()} == {
+            topics.TYPES[c.topic]: "ros2msg" for c in summary.channels.values()
+        }
         for channel in summary.channels.values():
-            assert channel.message_encoding == "cdr" and summary.schemas[channel.schema_id].name == topics.TYPES[channel.topic]
+            assert (
+                channel.message_encoding == "cdr"
+                and summary.schemas[channel.schema_id].name == topics.TYPES[channel.topic]
+            )
             assert "reliability: reliable" in channel.metadata["offered_qos_profiles"]
-        assert summary.chunk_indexes and all(c.message_index_offsets and c.message_index_length > 0 for c in summary.chunk_indexes)
+        assert summary.chunk_indexes and all(
+            c.message_index_offsets and c.message_index_length > 0 for c in summary.chunk_indexes
+        )
         indexed = sum(len(c.message_index_offsets) for c in summary.chunk_indexes)
         assert indexed >= len(summary.channels)
         log_times = [m.log_time for _, _, m in reader.iter_messages(log_time_order=False)]
@@ -210,7 +268,10 @@ def bad_root(tmp_path_factory) -> Path:
     missing = {"img_name": "missing.png", "instances": good[0]["instances"]}
     broken = {"img_name": "broken.png", "instances": good[1]["instances"]}
     third = {"img_name": "third.png", "instances": good[0]["instances"]}
-    for name, entries in (("whirl_bad", [good[0], unknown, malformed, good[1], missing, broken, third]), ("whirl_broken", [good[0], broken])):
+    for name, entries in (
+        ("whirl_bad", [good[0], unknown, malformed, good[1], missing, broken, third]),
+        ("whirl_broken", [good[0], broken]),
+    ):
         (root / name).mkdir()
         torch.save(entries, root / name / "data_test.pt")
     return root
@@ -220,13 +281,21 @@ def test_bad_data_refuses_the_whole_split_naming_the_images(bad_root, tmp_path):
     split = load_split(bad_root, "whirl_bad", "test", skip_bad=True)
     with pytest.raises(PackRefused) as refused:
         pack_split(split, tmp_path / "out")
-    assert "3 bad entries in whirl_bad/test" in str(refused.value) and "unknown.png" in str(refused.value) and "--skip-bad" in str(refused.value)
-    assert [p.split(":")[0] for p in refused.value.problems] == ["unknown.png instance 0", "malformed.png instance 0", "missing.png"]
+    assert (
+        "3 bad entries in whirl_bad/test" in str(refused.value)
+        and "unknown.png" in str(refused.value)
+        and "--skip-bad" in str(refused.value)
+    )
+    assert [p.split(":")[0] for p in refused.value.problems] == [
+        "unknown.png instance 0",
+        "malformed.png instance 0",
+        "missing.png",
+    ]
     assert "three_hands" in refused.value.problems[0] and "keypoint" in refused.value.problems[1]
     assert list(tmp_path.iterdir()) == []  # nothing written, not even a partial folder
 
     # An image that only fails when it is read (the loader cannot know) refuses the split too.
-    with pytest.raises(PackRefused, match="broken.png: cannot decode"):
+    with pytest.raises(PackRefused, match="broken.png: truncated PNG"):
         pack_split(load_split(bad_root, "whirl_broken", "test"), tmp_path / "out")
     assert list(tmp_path.iterdir()) == []
 
@@ -234,7 +303,12 @@ def test_bad_data_refuses_the_whole_split_naming_the_images(bad_root, tmp_path):
 def test_skip_bad_packs_the_rest_and_says_what_was_left_out(bad_root, tmp_path):
     result = pack_split(load_split(bad_root, "whirl_bad", "test", skip_bad=True), tmp_path / "out", skip_bad=True)
     assert result.frames == 3
-    assert [s.split(":")[0] for s in result.skipped] == ["unknown.png instance 0", "malformed.png instance 0", "missing.png", "broken.png"]
+    assert [s.split(":")[0] for s in result.skipped] == [
+        "unknown.png instance 0",
+        "malformed.png instance 0",
+        "missing.png",
+        "broken.png",
+    ]
     messages = rosbags_messages(result.path)
     names = [json.loads(m.data)["img_name"] for t, _, m in messages if t == topics.GROUND_TRUTH]
     assert names == ["dishwasher_000000.png", "oven_000000.png", "third.png"]
@@ -244,10 +318,18 @@ def test_skip_bad_packs_the_rest_and_says_what_was_left_out(bad_root, tmp_path):
 
 def test_pack_command_line(root, bad_root, tmp_path):
     env = plain_env()
-    done = threedoi(["bag", "pack", str(root), "--dataset", "whirl", "--split", "test", "--out", str(tmp_path / "whirl")], env)
+    done = threedoi(
+        ["bag", "pack", str(root), "--dataset", "whirl", "--split", "test", "--out", str(tmp_path / "whirl")], env
+    )
     assert done.returncode == 0, done.stderr
     assert "wrote" in done.stdout and "2 frames" in done.stdout and topics.IMAGE in done.stdout
-    assert {t for t, _, _ in mcap_messages(tmp_path / "whirl")} == {topics.CAMERA_INFO, topics.IMAGE, topics.QUERY_POINTS, topics.GROUND_TRUTH, topics.DESCRIPTION}
+    assert {t for t, _, _ in mcap_messages(tmp_path / "whirl")} == {
+        topics.CAMERA_INFO,
+        topics.IMAGE,
+        topics.QUERY_POINTS,
+        topics.GROUND_TRUTH,
+        topics.DESCRIPTION,
+    }
 
     refused = threedoi(["bag", "pack", str(bad_root), "--dataset", "whirl_bad", "--out", str(tmp_path / "bad")], env)
     lines = refused.stderr.strip().splitlines()
@@ -256,14 +338,34 @@ def test_pack_command_line(root, bad_root, tmp_path):
     assert all(line.startswith("bad: ") for line in lines[:-1])
     assert not (tmp_path / "bad").exists()
 
-    skipped = threedoi(["bag", "pack", str(bad_root), "--dataset", "whirl_bad", "--out", str(tmp_path / "bad"), "--skip-bad", "--interval", "0.1"], env)
+    skipped = threedoi(
+        [
+            "bag",
+            "pack",
+            str(bad_root),
+            "--dataset",
+            "whirl_bad",
+            "--out",
+            str(tmp_path / "bad"),
+            "--skip-bad",
+            "--interval",
+            "0.1",
+        ],
+        env,
+    )
     assert skipped.returncode == 0, skipped.stderr
     assert skipped.stderr.count("warning: left out") == 4 and "3 frames, 4 left out" in skipped.stdout
     times = [log_time for t, log_time, _ in rosbags_messages(tmp_path / "bad") if t == topics.QUERY_POINTS]
     assert np.diff(times).tolist() == [100_000_000, 100_000_000]
 
-    missing = threedoi(["bag", "pack", str(tmp_path / "nowhere"), "--dataset", "whirl", "--out", str(tmp_path / "x")], env)
-    assert missing.returncode == 1 and missing.stderr.strip().count("\n") == 0 and "data_test.pt not found" in missing.stderr
+    missing = threedoi(
+        ["bag", "pack", str(tmp_path / "nowhere"), "--dataset", "whirl", "--out", str(tmp_path / "x")], env
+    )
+    assert (
+        missing.returncode == 1
+        and missing.stderr.strip().count("\n") == 0
+        and "data_test.pt not found" in missing.stderr
+    )
 
 
 def test_pack_images_without_ground_truth(tmp_path):
@@ -296,8 +398,31 @@ def test_pack_images_uses_a_camera_calibration(tmp_path):
     folder.mkdir()
     shutil.copy(DATA / "images" / "AR_4ftr44oANPU_34_900_35.jpg", folder / "a.jpg")
     calibration = tmp_path / "camera.yaml"
-    calibration.write_text(yaml.safe_dump({"image_width": 1280, "image_height": 720, "camera_matrix": {"rows": 3, "cols": 3, "data": [900.0, 0, 640, 0, 910.0, 360, 0, 0, 1]}}))
-    done = threedoi(["bag", "pack-images", str(folder), "--point", "10,20", "--point", "30,40", "--camera-info", str(calibration), "--out", str(tmp_path / "bag")], plain_env())
+    calibration.write_text(
+        yaml.safe_dump(
+            {
+                "image_width": 1280,
+                "image_height": 720,
+                "camera_matrix": {"rows": 3, "cols": 3, "data": [900.0, 0, 640, 0, 910.0, 360, 0, 0, 1]},
+            }
+        )
+    )
+    done = threedoi(
+        [
+            "bag",
+            "pack-images",
+            str(folder),
+            "--point",
+            "10,20",
+            "--point",
+            "30,40",
+            "--camera-info",
+            str(calibration),
+            "--out",
+            str(tmp_path / "bag"),
+        ],
+        plain_env(),
+    )
     assert done.returncode == 0, done.stderr
     (info,) = [m for t, _, m in rosbags_messages(tmp_path / "bag") if t == topics.CAMERA_INFO]
     assert list(info.k) == [900.0, 0, 640, 0, 910.0, 360, 0, 0, 1]

@@ -9,19 +9,26 @@ import numpy as np
 import pytest
 import torch
 
-import reference as ref
-from threedoi_ros.heads import decode_axis, encode_axis
 from threedoi_ros.checkpoint import synthetic_state_dict
-from threedoi_ros.network.config import TINY
+from threedoi_ros.heads import ARTICULATION, Classification, decode_axis, encode_axis
+from threedoi_ros.inference.postprocess import box_from_mask, low_res_to_model_frame, resize_maps
+from threedoi_ros.inference.preprocess import image_to_input, points_to_model
 from threedoi_ros.network import attention
 from threedoi_ros.network.attention.bias import rel_pos_terms
 from threedoi_ros.network.attention.folded import folded_attention
 from threedoi_ros.network.attention.masked import masked_attention, spare_keys
-from threedoi_ros.network.image_encoder import Attention, ImageEncoderViT, PatchEmbed, filled_tokens, window_partition, window_unpartition
+from threedoi_ros.network.config import TINY
+from threedoi_ros.network.image_encoder import (
+    Attention,
+    ImageEncoderViT,
+    PatchEmbed,
+    filled_tokens,
+    window_partition,
+    window_unpartition,
+)
 from threedoi_ros.network.prompt_encoder import PromptEncoder
-from threedoi_ros.inference.postprocess import box_from_mask, low_res_to_model_frame, resize_maps
-from threedoi_ros.inference.preprocess import image_to_input, points_to_model
-from threedoi_ros.heads import ARTICULATION, Classification
+
+import reference as ref
 
 
 def _prompt_encoder_with_known_matrix() -> PromptEncoder:
@@ -60,7 +67,10 @@ def test_dense_positional_encoding_uses_cell_centres():
         assert pe[129, row, col].item() == pytest.approx(math.cos(2 * math.pi * v), abs=1e-5)
 
 
-@pytest.mark.parametrize("batch, size, keys", [(2, (5, 7), None), (1, (14, 14), None), (2, (8, 14), (14, 14)), (1, (14, 8), (14, 14)), (1, (3, 2), (5, 7))])
+@pytest.mark.parametrize(
+    "batch, size, keys",
+    [(2, (5, 7), None), (1, (14, 14), None), (2, (8, 14), (14, 14)), (1, (14, 8), (14, 14)), (1, (3, 2), (5, 7))],
+)
 def test_rel_pos_terms_dot_each_query_with_its_offsets_row(batch, size, keys):
     """rel_h[i, r] = q_i . R_h[row(i) - r + h - 1] and rel_w[i, c] = q_i . R_w[col(i) - c + w - 1],
     written out query by query, for a strided q like the projection's, with the queries on the
@@ -87,11 +97,17 @@ def test_window_partition_groups_windows_by_how_the_grid_fills_them_and_round_tr
     x = torch.randn(1, 64, 64, 3)
     groups = window_partition(x, 14)
     assert [(tuple(windows.shape), filled) for windows, filled in groups] == [
-        ((16, 196, 3), (14, 14)), ((4, 196, 3), (14, 8)), ((4, 196, 3), (8, 14)), ((1, 196, 3), (8, 8))]
+        ((16, 196, 3), (14, 14)),
+        ((4, 196, 3), (14, 8)),
+        ((4, 196, 3), (8, 14)),
+        ((1, 196, 3), (8, 8)),
+    ]
     assert torch.all(groups[1][0].view(4, 14, 14, 3)[:, :, 8:] == 0)  # right edge: columns 64..69 are padding
     assert torch.all(groups[2][0].view(4, 14, 14, 3)[:, 8:] == 0)
     assert torch.equal(groups[3][0].view(14, 14, 3)[:8, :8], x[0, 56:, 56:])
-    assert torch.equal(window_unpartition([filled_tokens(windows, (14, 14), filled) for windows, filled in groups], 14, (64, 64)), x)
+    assert torch.equal(
+        window_unpartition([filled_tokens(windows, (14, 14), filled) for windows, filled in groups], 14, (64, 64)), x
+    )
 
 
 @pytest.mark.parametrize("batch, h, w, window", [(2, 28, 28, 14), (1, 30, 17, 7), (3, 5, 9, 4), (1, 13, 13, 14)])
@@ -103,7 +119,11 @@ def test_window_partition_matches_padding_then_permuting(batch, h, w, window):
     hp, wp = -(-h // window) * window, -(-w // window) * window
     grid = fill.expand(batch, hp, wp, 5).clone()
     grid[:, :h, :w] = x
-    expected = grid.view(batch, hp // window, window, wp // window, window, 5).permute(0, 1, 3, 2, 4, 5).reshape(batch, hp // window, wp // window, window * window, 5)
+    expected = (
+        grid.view(batch, hp // window, window, wp // window, window, 5)
+        .permute(0, 1, 3, 2, 4, 5)
+        .reshape(batch, hp // window, wp // window, window * window, 5)
+    )
 
     def blocks(size: int, filled: int) -> slice:
         return slice(0, size // window) if filled == window else slice(size // window, size // window + 1)
@@ -112,11 +132,15 @@ def test_window_partition_matches_padding_then_permuting(batch, h, w, window):
     assert sum(windows.shape[0] for windows, _ in groups) == batch * (hp // window) * (wp // window)
     for windows, (rows, cols) in groups:
         assert torch.equal(windows, expected[:, blocks(h, rows), blocks(w, cols)].reshape(-1, window * window, 5))
-    back = window_unpartition([filled_tokens(windows, (window, window), filled) for windows, filled in groups], window, (h, w))
+    back = window_unpartition(
+        [filled_tokens(windows, (window, window), filled) for windows, filled in groups], window, (h, w)
+    )
     assert back.is_contiguous() and torch.equal(back, x)
     for (with_spare, _), (windows, _) in zip(window_partition(x, window, fill=fill, spare=3), groups):
         assert with_spare.shape == (windows.shape[0], window * window + 3, 5)
-        assert torch.equal(with_spare[:, : window * window], windows) and torch.all(with_spare[:, window * window :] == 0)
+        assert torch.equal(with_spare[:, : window * window], windows) and torch.all(
+            with_spare[:, window * window :] == 0
+        )
 
 
 @pytest.mark.parametrize("dtype", [torch.float64, torch.bfloat16])
@@ -185,7 +209,10 @@ def test_axis_encode_decode_round_trip():
         angle = rng.uniform(0, math.pi)
         through = center + rng.uniform(-0.15, 0.15, size=2)
         direction = np.array([math.cos(angle), math.sin(angle)])
-        line = decode_axis(encode_axis(np.concatenate([through - 0.05 * direction, through + 0.05 * direction])[None], center[None]), center[None])[0]
+        line = decode_axis(
+            encode_axis(np.concatenate([through - 0.05 * direction, through + 0.05 * direction])[None], center[None]),
+            center[None],
+        )[0]
         again = decode_axis(encode_axis(line[None], center[None]), center[None])[0]
         np.testing.assert_allclose(again, line, atol=2e-4)
         # the decoded segment lies on the original line: cross product with the direction is ~0
@@ -235,7 +262,9 @@ def test_resize_maps_identity_and_shape():
     # strided, reversed and float64 inputs give what their contiguous float32 copy gives
     padded = np.random.default_rng(3).normal(size=(3, 772, 1024)).astype(np.float32)
     for other in (padded[:, :768], maps[:, ::-1], maps.astype(np.float64)):
-        np.testing.assert_array_equal(resize_maps(other, (720, 1280)), resize_maps(np.ascontiguousarray(other, dtype=np.float32), (720, 1280)))
+        np.testing.assert_array_equal(
+            resize_maps(other, (720, 1280)), resize_maps(np.ascontiguousarray(other, dtype=np.float32), (720, 1280))
+        )
 
 
 def test_preprocess_matches_reference(photos):
@@ -248,7 +277,9 @@ def test_preprocess_matches_reference(photos):
 def test_preprocess_does_not_resample_model_sized_images():
     rgb = np.random.default_rng(3).integers(0, 256, size=(768, 1024, 3), dtype=np.uint8)
     got = image_to_input(rgb, torch.device("cpu"))[0, :, :768].numpy()
-    expected = (rgb.transpose(2, 0, 1) / 255.0 - np.array([0.485, 0.456, 0.406])[:, None, None]) / np.array([0.229, 0.224, 0.225])[:, None, None]
+    expected = (rgb.transpose(2, 0, 1) / 255.0 - np.array([0.485, 0.456, 0.406])[:, None, None]) / np.array(
+        [0.229, 0.224, 0.225]
+    )[:, None, None]
     np.testing.assert_allclose(got, expected, atol=1e-6)
 
 
@@ -256,7 +287,9 @@ def test_points_are_scaled_and_truncated_to_model_pixels():
     pts = np.array([[640.0, 360.0], [1.9, 0.0], [1279.9, 719.9]])
     np.testing.assert_array_equal(points_to_model(pts, (720, 1280)), [[512, 384], [1, 0], [1023, 767]])
     # the authors' rule int(x_norm * 1024) for an annotated normalised point
-    np.testing.assert_array_equal(points_to_model(np.array([[0.3337 * 500, 0.81 * 400]]), (400, 500)), [[int(0.3337 * 1024), int(0.81 * 768)]])
+    np.testing.assert_array_equal(
+        points_to_model(np.array([[0.3337 * 500, 0.81 * 400]]), (400, 500)), [[int(0.3337 * 1024), int(0.81 * 768)]]
+    )
 
 
 def test_classification_label_and_probs():
@@ -275,19 +308,46 @@ def test_attention_reformulations_equal_plain_attention():
     image_k = torch.randn(3, 4096, 256, dtype=torch.float64)
     image_v = torch.randn(3, 4096, 256, dtype=torch.float64)
     with torch.no_grad():
-        torch.testing.assert_close(attn.tokens_to_image(tokens, image_k, image_v), attn(tokens, image_k, image_v), rtol=1e-10, atol=1e-10)
+        torch.testing.assert_close(
+            attn.tokens_to_image(tokens, image_k, image_v), attn(tokens, image_k, image_v), rtol=1e-10, atol=1e-10
+        )
         one = slice(0, 1)  # a single prompt takes the plain matrix product
-        torch.testing.assert_close(attn.tokens_to_image(tokens[one], image_k[one], image_v[one]), attn(tokens[one], image_k[one], image_v[one]), rtol=1e-10, atol=1e-10)
-        torch.testing.assert_close(attn.image_to_tokens(image_k, tokens, tokens, residual=image_v), image_v + attn(image_k, tokens, tokens), rtol=1e-10, atol=1e-10)
+        torch.testing.assert_close(
+            attn.tokens_to_image(tokens[one], image_k[one], image_v[one]),
+            attn(tokens[one], image_k[one], image_v[one]),
+            rtol=1e-10,
+            atol=1e-10,
+        )
+        torch.testing.assert_close(
+            attn.image_to_tokens(image_k, tokens, tokens, residual=image_v),
+            image_v + attn(image_k, tokens, tokens),
+            rtol=1e-10,
+            atol=1e-10,
+        )
         shared = image_k[:1]  # image tokens shared by every prompt, before the first layer
         one_by_one = torch.cat([attn(tokens[i : i + 1], shared, image_v[:1]) for i in range(3)])
         torch.testing.assert_close(attn(tokens, shared, image_v[:1]), one_by_one, rtol=1e-10, atol=1e-10)
-        torch.testing.assert_close(attn.image_to_tokens(shared, tokens, tokens, residual=shared), shared + attn(shared.expand(3, -1, -1), tokens, tokens), rtol=1e-10, atol=1e-10)
-        torch.testing.assert_close(attn.image_to_tokens(image_k[one], tokens[one], tokens[one], residual=image_v[one]), image_v[one] + attn(image_k[one], tokens[one], tokens[one]), rtol=1e-10, atol=1e-10)
+        torch.testing.assert_close(
+            attn.image_to_tokens(shared, tokens, tokens, residual=shared),
+            shared + attn(shared.expand(3, -1, -1), tokens, tokens),
+            rtol=1e-10,
+            atol=1e-10,
+        )
+        torch.testing.assert_close(
+            attn.image_to_tokens(image_k[one], tokens[one], tokens[one], residual=image_v[one]),
+            image_v[one] + attn(image_k[one], tokens[one], tokens[one]),
+            rtol=1e-10,
+            atol=1e-10,
+        )
         positions = torch.randn(1, 4096, 256, dtype=torch.float64)  # the grid's, shared by every prompt
         for batch in (slice(None), one):
             expected = attn(tokens[batch], image_k[batch] + positions, image_v[batch])
-            torch.testing.assert_close(attn.tokens_to_image(tokens[batch], image_k[batch], image_v[batch], positions), expected, rtol=1e-10, atol=1e-10)
+            torch.testing.assert_close(
+                attn.tokens_to_image(tokens[batch], image_k[batch], image_v[batch], positions),
+                expected,
+                rtol=1e-10,
+                atol=1e-10,
+            )
 
 
 def test_transformer_reads_only_the_tokens_asked_for():
@@ -298,7 +358,9 @@ def test_transformer_reads_only_the_tokens_asked_for():
     transformer = _synthetic(TwoWayTransformer(), "mask_decoder.transformer.", 2)
     torch.manual_seed(0)
     with torch.no_grad():
-        image = transformer.image_tokens(torch.randn(1, 256, 16, 16, dtype=torch.float64), torch.randn(1, 256, 16, 16, dtype=torch.float64))
+        image = transformer.image_tokens(
+            torch.randn(1, 256, 16, 16, dtype=torch.float64), torch.randn(1, 256, 16, 16, dtype=torch.float64)
+        )
         tokens = torch.randn(3, 7, 256, dtype=torch.float64)
         everything, keys = transformer(image, tokens)
         read, read_keys = transformer(image, tokens, read=slice(1, 2))
@@ -355,7 +417,9 @@ def test_every_form_of_biased_attention_equals_the_explicit_softmax(batch, grid)
     expected = torch.softmax(q @ k.transpose(-1, -2) / 4.0 + bias, dim=-1) @ v
     torch.testing.assert_close(masked_attention(q, k, v, rel_h, rel_w), expected, rtol=1e-10, atol=1e-10)
     torch.testing.assert_close(folded_attention(q, k, v, rel_h, rel_w), expected, rtol=1e-10, atol=1e-10)
-    torch.testing.assert_close(folded_attention(q, k, v, rel_h, rel_w, quadrants=True), expected, rtol=1e-10, atol=1e-10)
+    torch.testing.assert_close(
+        folded_attention(q, k, v, rel_h, rel_w, quadrants=True), expected, rtol=1e-10, atol=1e-10
+    )
     # bf16 builds the mask as a product with the one-hot position code instead of a broadcast sum
     low = [x.bfloat16() for x in (q, k, v, rel_h, rel_w)]
     bias = low[3].double().flatten(2, 3)[..., rows] + low[4].double().flatten(2, 3)[..., cols]
@@ -377,7 +441,9 @@ def test_masked_attention_gives_spare_keys_no_weight(grid):
     torch.testing.assert_close(masked_attention(q, k, v, rel_h, rel_w), expected, rtol=1e-10, atol=1e-10)
     low = [x.bfloat16() for x in (q, k, v, rel_h, rel_w)]
     without = masked_attention(low[0], low[1][..., :length, :], low[2][..., :length, :], *low[3:])
-    torch.testing.assert_close(masked_attention(*low).double(), without.double(), rtol=0.01, atol=0.01)  # a rounding apart
+    torch.testing.assert_close(
+        masked_attention(*low).double(), without.double(), rtol=0.01, atol=0.01
+    )  # a rounding apart
 
 
 def test_spare_keys_round_windows_up_to_a_multiple_of_16_where_the_mask_is_a_product():
@@ -394,7 +460,11 @@ def test_fast_global_attention_folds_by_quadrants_where_the_grid_halves(monkeypa
 
     calls = []
     kernel = folded.FUSED_CPU_ATTENTION
-    monkeypatch.setattr(folded, "FUSED_CPU_ATTENTION", lambda *args, **kwargs: calls.append(args[1].shape[-2]) or kernel(*args, **kwargs))
+    monkeypatch.setattr(
+        folded,
+        "FUSED_CPU_ATTENTION",
+        lambda *args, **kwargs: calls.append(args[1].shape[-2]) or kernel(*args, **kwargs),
+    )
     torch.manual_seed(1)
     length = grid * grid
     q, k, v = (torch.randn(1, 2, length, 16).bfloat16() for _ in range(3))
@@ -424,7 +494,8 @@ def test_patch_embedding_equals_the_strided_convolution():
 def test_bf16_linear_with_its_epilogue_equals_linear_then_activation(act):
     from threedoi_ros.network import layers
 
-    assert layers._HAS_ONEDNN_LINEAR  # the x86 CPU build has oneDNN: the fused call is the one under test
+    # oneDNN's fused call where this CPU runs bf16 natively (AVX-512-BF16, AMX), torch's linear elsewhere
+    assert layers._HAS_ONEDNN_LINEAR == bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
     torch.manual_seed(0)
     layer = torch.nn.Linear(96, 200).bfloat16()
     x = torch.randn(2, 7, 96)
@@ -463,7 +534,9 @@ def test_linear_adds_the_residual(dtype):
         got = layers.linear(x, layer.weight, layer.bias, residual=residual)
         if dtype == torch.float32:
             assert torch.equal(got, residual + layer(x))
-        reference = torch.nn.functional.linear(x.double(), layer.weight.double(), layer.bias.double()) + residual.double()
+        reference = (
+            torch.nn.functional.linear(x.double(), layer.weight.double(), layer.bias.double()) + residual.double()
+        )
     assert got.dtype == dtype and got.shape == (2, 7, 64)
     torch.testing.assert_close(got.double(), reference, rtol=0.02, atol=0.02)
 
@@ -483,7 +556,9 @@ def test_decoders_upscale_only_the_rows_the_model_frame_reads(tiny_predictor):
     assert full.shape == (2, 256, 256) and top.shape == (2, 196, 256)
     torch.testing.assert_close(top, full[:, :196], rtol=0, atol=0)
     for size in ((768, 1024), (192, 256)):
-        torch.testing.assert_close(low_res_to_model_frame(top, size), low_res_to_model_frame(full, size), rtol=0, atol=0)
+        torch.testing.assert_close(
+            low_res_to_model_frame(top, size), low_res_to_model_frame(full, size), rtol=0, atol=0
+        )
     with pytest.raises(ValueError, match="top 193 rows, got 192"):
         low_res_to_model_frame(full[:, :192], (768, 1024))
 

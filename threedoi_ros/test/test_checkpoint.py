@@ -47,7 +47,9 @@ def test_make_test_checkpoint_is_deterministic(tmp_path):
 
 def test_authors_dict_with_other_entries_loads(tmp_path, tiny_checkpoint):
     path = tmp_path / "with_optimizer.pth"
-    torch.save({"model": _tiny_state(tiny_checkpoint), "optimizer": {"state": {}, "lr": 1e-4}, "stats": {"epoch": 3}}, path)
+    torch.save(
+        {"model": _tiny_state(tiny_checkpoint), "optimizer": {"state": {}, "lr": 1e-4}, "stats": {"epoch": 3}}, path
+    )
     assert load_network(path).encoder_config.name == "tiny"
 
 
@@ -188,8 +190,21 @@ def test_cli_reports_bad_checkpoint_in_one_line(tmp_path):
     bad = tmp_path / "bad.pth"
     bad.write_bytes(b"\x80\x04garbage")
     proc = subprocess.run(
-        [sys.executable, "-m", "threedoi_ros.cli", "predict", str(PHOTOS[0]), "--point", "10,10", "--checkpoint", str(bad), "--out", str(tmp_path / "o")],
-        capture_output=True, text=True,
+        [
+            sys.executable,
+            "-m",
+            "threedoi_ros.cli",
+            "predict",
+            str(PHOTOS[0]),
+            "--point",
+            "10,10",
+            "--checkpoint",
+            str(bad),
+            "--out",
+            str(tmp_path / "o"),
+        ],
+        capture_output=True,
+        text=True,
     )
     assert proc.returncode == 1
     lines = proc.stderr.strip().splitlines()

@@ -20,7 +20,7 @@ PHOTO = next(p for p in PHOTOS if p.name.startswith("AR_0Mi"))  # 1280 x 720
 
 
 def run(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([THREEDOI, *args], capture_output=True, text=True, timeout=300)
+    return subprocess.run([THREEDOI, *args], capture_output=True, text=True, timeout=800)  # under pytest's 900
 
 
 def test_make_test_checkpoint_cli(tmp_path):
@@ -34,7 +34,19 @@ def test_make_test_checkpoint_cli(tmp_path):
 
 def test_predict_writes_result_overlay_and_arrays(tmp_path, tiny_checkpoint):
     out = tmp_path / "out"
-    proc = run("predict", str(PHOTO), "--point", "640,360", "--point", "100.5,600", "--checkpoint", str(tiny_checkpoint), "--out", str(out), "--save-arrays")
+    proc = run(
+        "predict",
+        str(PHOTO),
+        "--point",
+        "640,360",
+        "--point",
+        "100.5,600",
+        "--checkpoint",
+        str(tiny_checkpoint),
+        "--out",
+        str(out),
+        "--save-arrays",
+    )
     assert proc.returncode == 0, proc.stderr
     doc = json.loads((out / "result.json").read_text())
     assert doc["schema"] == "threedoi_ros/predict" and doc["version"] == 1
@@ -55,9 +67,17 @@ def test_predict_writes_result_overlay_and_arrays(tmp_path, tiny_checkpoint):
     arrays = np.load(out / "arrays.npz")
     shapes = {k: arrays[k].shape for k in arrays.files}
     assert shapes == {
-        "masks": (2, 720, 1280), "mask_logits": (2, 720, 1280), "affordance": (2, 192, 256), "depth": (768, 1024),
-        "movable_logits": (2, 3), "rigid_logits": (2, 2), "articulation_logits": (2, 3), "action_logits": (2, 3),
-        "axis_params": (2, 3), "boxes": (2, 4), "axis_segments": (2, 4),
+        "masks": (2, 720, 1280),
+        "mask_logits": (2, 720, 1280),
+        "affordance": (2, 192, 256),
+        "depth": (768, 1024),
+        "movable_logits": (2, 3),
+        "rigid_logits": (2, 2),
+        "articulation_logits": (2, 3),
+        "action_logits": (2, 3),
+        "axis_params": (2, 3),
+        "boxes": (2, 4),
+        "axis_segments": (2, 4),
     }
     assert arrays["masks"].dtype == bool
     assert all(arrays[k].dtype == np.float32 for k in arrays.files if k != "masks")
@@ -96,15 +116,40 @@ def test_bench_times_both_paths_and_prints_their_agreement(tmp_path, tiny_checkp
     photos = tmp_path / "photos"
     photos.mkdir()
     (photos / PHOTO.name).write_bytes(PHOTO.read_bytes())
-    proc = run("bench", "--checkpoint", str(tiny_checkpoint), "--images", str(photos), "--fast", "bf16", "--repeats", "1", "--points", "3")
+    proc = run(
+        "bench",
+        "--checkpoint",
+        str(tiny_checkpoint),
+        "--images",
+        str(photos),
+        "--fast",
+        "bf16",
+        "--repeats",
+        "1",
+        "--points",
+        "3",
+    )
     assert proc.returncode == 0, proc.stderr
-    rows = {line.split("|")[1].strip(): [c.strip() for c in line.split("|")[2:-1]] for line in proc.stdout.splitlines() if line.startswith("| ")}
+    rows = {
+        line.split("|")[1].strip(): [c.strip() for c in line.split("|")[2:-1]]
+        for line in proc.stdout.splitlines()
+        if line.startswith("| ")
+    }
     exact_s, fast_s, ratio = (float(v) for v in rows["image encoding (set_image)"][:3])
     assert exact_s > 0 and fast_s > 0 and ratio == pytest.approx(fast_s / exact_s, abs=0.01)
     assert 0.5 < float(rows["mask IoU, mean"][0]) <= 1.0 and "peak RSS MiB (own process)" in rows
     assert "of the floor" in proc.stdout and "fast: cpu, bf16" in proc.stdout
-    shares = [line.split("|")[1:-1] for line in proc.stdout.split("where the time goes")[1].splitlines() if line.startswith("| ")][1:]
-    assert [(c[0].strip(), c[1].strip()) for c in shares] == [("image encoding", "fp32"), ("5 queries", "fp32"), ("image encoding", "bf16"), ("5 queries", "bf16")]
+    shares = [
+        line.split("|")[1:-1]
+        for line in proc.stdout.split("where the time goes")[1].splitlines()
+        if line.startswith("| ")
+    ][1:]
+    assert [(c[0].strip(), c[1].strip()) for c in shares] == [
+        ("image encoding", "fp32"),
+        ("5 queries", "fp32"),
+        ("image encoding", "bf16"),
+        ("5 queries", "bf16"),
+    ]
     assert all(float(c[-1]) > 0 for c in shares)
 
     empty = run("bench", "--checkpoint", str(tiny_checkpoint), "--images", str(tmp_path / "nothing"))

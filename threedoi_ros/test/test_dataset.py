@@ -29,8 +29,8 @@ from threedoi_ros.dataset import (
     write_depth,
     write_split,
 )
-from threedoi_ros.inference.preprocess import points_to_model
 from threedoi_ros.heads import ACTION, ARTICULATION, MOVABLE, RIGID
+from threedoi_ros.inference.preprocess import points_to_model
 
 DATA = Path(__file__).resolve().parent / "data"
 ANNOTATIONS = DATA / "annotations.json"
@@ -55,8 +55,17 @@ def door(**changes) -> dict:
     return raw
 
 
-FIXTURE = {"keypoint": [0.1, 0.9], "movable": "fixture", "rigid": "n/a", "kinematic": "n/a", "pull_or_push": "n/a",
-           "affordance": [-1, -1], "axis": [-1, -1, -1, -1], "bbox": [-1, -1, -1, -1], "mask": []}
+FIXTURE = {
+    "keypoint": [0.1, 0.9],
+    "movable": "fixture",
+    "rigid": "n/a",
+    "kinematic": "n/a",
+    "pull_or_push": "n/a",
+    "affordance": [-1, -1],
+    "axis": [-1, -1, -1, -1],
+    "bbox": [-1, -1, -1, -1],
+    "mask": [],
+}
 
 
 @pytest.fixture(scope="module")
@@ -72,7 +81,11 @@ def demo_root(tmp_path_factory) -> Path:
 def test_labels_become_class_indices_of_the_heads():
     inst = parse_instance(door(), "img.jpg", 0)
     assert (inst.movable, inst.rigid, inst.articulation, inst.action) == (
-        MOVABLE.index("one_hand"), RIGID.index("yes"), ARTICULATION.index("rotation"), ACTION.index("pull"))
+        MOVABLE.index("one_hand"),
+        RIGID.index("yes"),
+        ARTICULATION.index("rotation"),
+        ACTION.index("pull"),
+    )
     assert inst.keypoint == (0.4, 0.5) and inst.box == (0.3, 0.2, 0.5, 0.8) and len(inst.polygon) == 4
 
 
@@ -160,7 +173,8 @@ def test_polygon_mask_of_a_rectangle_truncates_then_fills_like_coco():
 
 
 def test_polygon_mask_of_an_l_shape_has_the_area_of_its_two_rectangles():
-    # Vertices on exact pixel multiples: x in {0.25, 0.5, 0.75} -> 256, 512, 768; y in {0.25, 0.5, 0.75} -> 192, 384, 576.
+    # Vertices on exact pixel multiples:
+    # x in {0.25, 0.5, 0.75} -> 256, 512, 768; y in {0.25, 0.5, 0.75} -> 192, 384, 576.
     l_shape = ((0.25, 0.25), (0.5, 0.25), (0.5, 0.5), (0.75, 0.5), (0.75, 0.75), (0.25, 0.75))
     mask = polygon_mask(l_shape)
     assert mask.sum() == 256 * 384 + 256 * 192
@@ -237,7 +251,9 @@ def test_depth_round_trips_in_units_of_1_512_metre(tmp_path):
     assert raw.dtype == np.uint16 and raw.tolist() == [[512, 1280, 0], [1, round((3.0 + 1 / 1024) * 512), 127 * 512]]
     back = read_depth(files, name)
     assert back.fov_rad == 0.9
-    np.testing.assert_allclose(back.metres, [[1.0, 2.5, -1.0], [1 / 512, round((3 + 1 / 1024) * 512) / 512, 127.0]], rtol=1e-6)
+    np.testing.assert_allclose(
+        back.metres, [[1.0, 2.5, -1.0], [1 / 512, round((3 + 1 / 1024) * 512) / 512, 127.0]], rtol=1e-6
+    )
     with pytest.raises(ValueError, match="beyond 128 m"):
         write_depth(tmp_path, name, DepthGroundTruth(np.full((2, 2), 200.0, dtype=np.float32), None))
 
@@ -247,15 +263,25 @@ def _photo_items(names_and_instances, photos=PHOTOS):
 
 
 def test_write_then_load_returns_the_same_annotations(tmp_path):
-    items = _photo_items([("AR_0Mi_dDnmF2Y_6_2610_15.jpg", [door(pull_or_push="free movement"), FIXTURE]),
-                          ("EK_0037_P28_101_frame_0000031096.jpg", [door()])])
+    items = _photo_items(
+        [
+            ("AR_0Mi_dDnmF2Y_6_2610_15.jpg", [door(pull_or_push="free movement"), FIXTURE]),
+            ("EK_0037_P28_101_frame_0000031096.jpg", [door()]),
+        ]
+    )
     pt = write_split(tmp_path, "3doi_v1", "val", items)
     assert pt == tmp_path / "3doi_v1" / "data_val.pt"
     # Plain data as given, loadable without unpickling anything else.
     raw = torch.load(pt, weights_only=True)
-    assert raw[0]["instances"][0]["pull_or_push"] == "free movement" and raw[1]["img_name"] == "EK_0037_P28_101_frame_0000031096.jpg"
+    assert (
+        raw[0]["instances"][0]["pull_or_push"] == "free movement"
+        and raw[1]["img_name"] == "EK_0037_P28_101_frame_0000031096.jpg"
+    )
     split = load_split(tmp_path, "3doi_v1", "val")
-    assert [img.name for img in split.images] == ["AR_0Mi_dDnmF2Y_6_2610_15.jpg", "EK_0037_P28_101_frame_0000031096.jpg"]
+    assert [img.name for img in split.images] == [
+        "AR_0Mi_dDnmF2Y_6_2610_15.jpg",
+        "EK_0037_P28_101_frame_0000031096.jpg",
+    ]
     assert split.images[0].annotation == parse_entry(items[0].annotation, 0)
     assert split.images[0].path == tmp_path / "images" / "AR_0Mi_dDnmF2Y_6_2610_15.jpg"
     assert split.images[0].path.read_bytes() == (PHOTOS / "AR_0Mi_dDnmF2Y_6_2610_15.jpg").read_bytes()
@@ -274,21 +300,47 @@ def test_whirl_datasets_keep_their_images_in_whirl_images(tmp_path):
 
 
 def test_writer_refuses_bad_data_and_writes_nothing(tmp_path):
-    items = _photo_items([("AR_0Mi_dDnmF2Y_6_2610_15.jpg", [door()]), ("AR_4ftr44oANPU_34_900_35.jpg", [door(rigid="perhaps")])])
+    items = _photo_items(
+        [("AR_0Mi_dDnmF2Y_6_2610_15.jpg", [door()]), ("AR_4ftr44oANPU_34_900_35.jpg", [door(rigid="perhaps")])]
+    )
     with pytest.raises(DatasetError, match=r"^AR_4ftr44oANPU_34_900_35.jpg instance 0: rigid: unknown label"):
         write_split(tmp_path, "3doi_v1", "test", items)
     assert not any(tmp_path.iterdir())
     with pytest.raises(DatasetError, match="not plain data"):
-        write_split(tmp_path, "3doi_v1", "test", _photo_items([("AR_0Mi_dDnmF2Y_6_2610_15.jpg", [door(keypoint=np.float32([0.4, 0.5]))])]))
+        write_split(
+            tmp_path,
+            "3doi_v1",
+            "test",
+            _photo_items([("AR_0Mi_dDnmF2Y_6_2610_15.jpg", [door(keypoint=np.float32([0.4, 0.5]))])]),
+        )
     with pytest.raises(DatasetError, match="metric depth can only be stored"):
-        write_split(tmp_path, "3doi_v1", "test", [SplitImage({"img_name": "AR_x.jpg", "instances": [door()]},
-                                                              PHOTOS / "AR_0Mi_dDnmF2Y_6_2610_15.jpg",
-                                                              DepthGroundTruth(np.ones((2, 2), np.float32), None))])
+        write_split(
+            tmp_path,
+            "3doi_v1",
+            "test",
+            [
+                SplitImage(
+                    {"img_name": "AR_x.jpg", "instances": [door()]},
+                    PHOTOS / "AR_0Mi_dDnmF2Y_6_2610_15.jpg",
+                    DepthGroundTruth(np.ones((2, 2), np.float32), None),
+                )
+            ],
+        )
     good = _photo_items([("AR_0Mi_dDnmF2Y_6_2610_15.jpg", [door()])])
     with pytest.raises(DatasetError, match=r"^AR_grey.png: expected an HxWx3 uint8 RGB array"):
-        write_split(tmp_path, "3doi_v1", "test", good + [SplitImage({"img_name": "AR_grey.png", "instances": [door()]}, np.zeros((4, 4), np.uint8))])
+        write_split(
+            tmp_path,
+            "3doi_v1",
+            "test",
+            good + [SplitImage({"img_name": "AR_grey.png", "instances": [door()]}, np.zeros((4, 4), np.uint8))],
+        )
     with pytest.raises(DatasetError, match=r"^AR_lost.jpg: image file not found"):
-        write_split(tmp_path, "3doi_v1", "test", good + [SplitImage({"img_name": "AR_lost.jpg", "instances": [door()]}, tmp_path / "lost.jpg")])
+        write_split(
+            tmp_path,
+            "3doi_v1",
+            "test",
+            good + [SplitImage({"img_name": "AR_lost.jpg", "instances": [door()]}, tmp_path / "lost.jpg")],
+        )
     assert not any(tmp_path.iterdir())
 
 
@@ -318,7 +370,8 @@ def test_a_missing_image_is_an_error_naming_it_and_skip_bad_collects_it(tmp_path
     assert [img.name for img in split.images] == ["AR_0Mi_dDnmF2Y_6_2610_15.jpg"]
     assert [str(e) for e in split.bad] == [
         f"AR_gone.jpg: image file not found: {tmp_path / 'images' / 'AR_gone.jpg'}",
-        "EK_0037_P28_101_frame_0000031096.jpg instance 1: kinematic: unknown label 'wobble' (expected one of freeform, rotation, translation, n/a)",
+        "EK_0037_P28_101_frame_0000031096.jpg instance 1: kinematic: unknown label 'wobble' (expected one of "
+        "freeform, rotation, translation, n/a)",
         "AR_0Mi_dDnmF2Y_6_2610_15.jpg: image listed twice",
     ]
 
@@ -362,13 +415,25 @@ def test_annotation_files_written_with_numpy_numbers_load_as_plain_numbers(tmp_p
     _write_raw(tmp_path, [{"img_name": name, "instances": [raw]}])
     got = load_split(tmp_path, "3doi_v1", "test").images[0].annotation
     assert got.instances[0].keypoint == pytest.approx(expected.instances[0].keypoint)
-    assert got.instances[0].box == expected.instances[0].box and got.instances[0].polygon == expected.instances[0].polygon
+    assert (
+        got.instances[0].box == expected.instances[0].box and got.instances[0].polygon == expected.instances[0].polygon
+    )
 
 
 def test_a_depth_file_without_its_valid_mask_is_bad(tmp_path):
     name = "taskonomy_wando_point_156_view_3_domain_rgb.png"
-    write_split(tmp_path, "3doi_v1", "test", [SplitImage({"img_name": name, "instances": [door()]}, PHOTOS / name,
-                                                          DepthGroundTruth(np.ones((512, 512), np.float32), None))])
+    write_split(
+        tmp_path,
+        "3doi_v1",
+        "test",
+        [
+            SplitImage(
+                {"img_name": name, "instances": [door()]},
+                PHOTOS / name,
+                DepthGroundTruth(np.ones((512, 512), np.float32), None),
+            )
+        ],
+    )
     assert load_split(tmp_path, "3doi_v1", "test").images[0].depth_files is not None
     omnidata_files(tmp_path / "omnidata_filtered", name).mask.unlink()
     with pytest.raises(DatasetError, match=f"^{name}: depth valid mask not found"):
@@ -381,7 +446,9 @@ def test_a_depth_file_without_its_valid_mask_is_bad(tmp_path):
 def test_shipped_annotations_cover_every_label_kind():
     doc = json.loads(ANNOTATIONS.read_text())
     assert "SYNTHETIC" in doc["synthetic_depth"]
-    instances = [parse_instance(raw, name, i) for name, e in doc["images"].items() for i, raw in enumerate(e["instances"])]
+    instances = [
+        parse_instance(raw, name, i) for name, e in doc["images"].items() for i, raw in enumerate(e["instances"])
+    ]
     assert sorted(doc["images"]) == sorted(p.name for p in PHOTOS.iterdir())
     for head, classes in (("movable", MOVABLE), ("articulation", ARTICULATION), ("action", ACTION), ("rigid", RIGID)):
         assert {inst.label(head) for inst in instances} >= set(range(len(classes))), head
@@ -401,7 +468,10 @@ def test_demo_datasets_are_written_in_the_authors_layout(demo_root):
     split = load_split(demo_root, "3doi_v1", "test")
     assert len(split.images) == 6 and split.instance_count == 28
     with_depth = [img.name for img in split.images if img.depth_files is not None]
-    assert with_depth == ["taskonomy_bonfield_point_42_view_6_domain_rgb.png", "taskonomy_wando_point_156_view_3_domain_rgb.png"]
+    assert with_depth == [
+        "taskonomy_bonfield_point_42_view_6_domain_rgb.png",
+        "taskonomy_wando_point_156_view_3_domain_rgb.png",
+    ]
     depth = split.images[-1].read_depth()
     assert depth.metres.shape == (512, 512) and depth.fov_rad == 1.0
     valid = depth.metres[depth.metres > 0]
@@ -410,4 +480,7 @@ def test_demo_datasets_are_written_in_the_authors_layout(demo_root):
     whirl = load_split(demo_root, "whirl", "test")
     assert [img.name for img in whirl.images] == ["dishwasher_000000.png", "oven_000000.png"]
     assert all(img.depth_files is None and img.source == "whirl" for img in whirl.images)
-    assert whirl.images[0].annotation.instances == next(i for i in split.images if i.name.startswith("taskonomy_wando")).annotation.instances
+    assert (
+        whirl.images[0].annotation.instances
+        == next(i for i in split.images if i.name.startswith("taskonomy_wando")).annotation.instances
+    )

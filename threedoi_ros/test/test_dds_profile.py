@@ -29,7 +29,9 @@ PROFILE_VARIABLE = "FASTRTPS_DEFAULT_PROFILES_FILE"
 
 def _parser_errors(profile: Path) -> str:
     env = os.environ | {PROFILE_VARIABLE: str(profile), "ROS_DOMAIN_ID": "71"}
-    proc = subprocess.run([sys.executable, "-c", CREATE_WRITER], env=env, capture_output=True, text=True, timeout=120, check=False)
+    proc = subprocess.run(
+        [sys.executable, "-c", CREATE_WRITER], env=env, capture_output=True, text=True, timeout=120, check=False
+    )
     assert proc.returncode == 0, proc.stderr
     # Fast DDS 2 logs parser errors on stdout, 3 on stderr
     return "\n".join(line for line in (proc.stdout + proc.stderr).splitlines() if "XMLPARSER" in line)
@@ -41,7 +43,10 @@ def test_both_profiles_say_the_same_in_their_own_spelling():
         return text.replace(tag, "HEARTBEAT")
 
     assert settings("fastdds_v2.xml", "heartbeatPeriod") == settings("fastdds_v3.xml", "heartbeat_period")
-    assert "<HEARTBEAT>" in settings("fastdds_v3.xml", "heartbeat_period") and "<nanosec>100000000</nanosec>" in (CONFIG / "fastdds_v3.xml").read_text()
+    assert (
+        "<HEARTBEAT>" in settings("fastdds_v3.xml", "heartbeat_period")
+        and "<nanosec>100000000</nanosec>" in (CONFIG / "fastdds_v3.xml").read_text()
+    )
 
 
 def test_the_jazzy_profile_loads_and_the_fast_dds_3_one_is_rejected():

@@ -12,9 +12,14 @@ import torch
 
 from threedoi_ros import Predictor
 from threedoi_ros.inference.benchmark import compare, encoder_flops, time_shares
+from threedoi_ros.inference.runtime import (
+    configure,
+    cpu_has_amx_bf16,
+    keep_freed_memory,
+    physical_cores,
+    resolve_precision,
+)
 from threedoi_ros.network.transformer import Attention, reduced_precision_products
-from threedoi_ros.inference.runtime import configure, cpu_has_amx_bf16, keep_freed_memory, physical_cores, resolve_precision
-
 
 THREEDOI = str(Path(sys.executable).parent / "threedoi")
 
@@ -45,7 +50,11 @@ def test_low_precision_encoder_agrees_with_fp32(tiny_checkpoint, tiny_predictor,
     assert layer.cross_attn_token_to_image.reduced_precision and layer.cross_attn_image_to_token.reduced_precision
     assert mask.transformer.final_attn_token_to_image.reduced_precision
     assert not layer.self_attn.reduced_precision  # the tokens' own attention stays exact
-    assert not any(getattr(m, "reduced_precision", False) for d in (tiny_predictor.net, fast.net.depth_decoder) for m in d.modules())
+    assert not any(
+        getattr(m, "reduced_precision", False)
+        for d in (tiny_predictor.net, fast.net.depth_decoder)
+        for m in d.modules()
+    )
 
     points = np.array([[100.0, 100.0], [960.0, 540.0], [1500.0, 900.0], [40.0, 1000.0]])
     exact_results = tiny_predictor.predict_image(photo, points)

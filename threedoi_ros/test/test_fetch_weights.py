@@ -12,8 +12,8 @@ from pathlib import Path
 
 import pytest
 
-from threedoi_ros.io.files import sha256_file
 from threedoi_ros.checkpoint.download import DownloadError, ServerRefused, fetch_weights, partial_path
+from threedoi_ros.io.files import sha256_file
 
 THREEDOI = str(Path(sys.executable).parent / "threedoi")
 
@@ -133,11 +133,21 @@ def test_download_that_is_not_a_checkpoint_is_discarded(server, tmp_path):
 
 
 def test_cli_fetch_weights(server, tiny_checkpoint, tmp_path):
-    proc = subprocess.run([THREEDOI, "fetch-weights", "--url", server.url, "--dest", str(tmp_path)], capture_output=True, text=True, timeout=120)
+    proc = subprocess.run(
+        [THREEDOI, "fetch-weights", "--url", server.url, "--dest", str(tmp_path)],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert proc.returncode == 0, proc.stderr
     assert f"sha256 {sha256_file(tiny_checkpoint)}" in proc.stdout
     assert (tmp_path / "ckpt.pth").is_file()
-    bad = subprocess.run([THREEDOI, "fetch-weights", "--url", server.url + "x", "--dest", str(tmp_path / "y.pth")], capture_output=True, text=True, timeout=120)
+    bad = subprocess.run(
+        [THREEDOI, "fetch-weights", "--url", server.url + "x", "--dest", str(tmp_path / "y.pth")],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert bad.returncode == 1 and bad.stderr.count("\n") == 1 and "HTTP 404" in bad.stderr
 
 

@@ -46,6 +46,7 @@ projection_matrix:
 
 # --- intrinsics ---------------------------------------------------------------------------------
 
+
 def test_default_is_the_authors_one_radian_horizontal_fov_centred():
     k = Intrinsics.default(1024, 768)
     assert k.fx == k.fy == pytest.approx(512 / math.tan(0.5))
@@ -114,7 +115,10 @@ def test_camera_calibration_yaml(tmp_path):
     "text,needle",
     [
         ("image_width: 1280\nimage_height: 720\n", "missing camera_matrix"),
-        (CALIBRATION_YAML.replace("  rows: 3\n  cols: 3\n  data: [910.0", "  rows: 2\n  cols: 3\n  data: [910.0"), "rows: 3, cols: 3"),
+        (
+            CALIBRATION_YAML.replace("  rows: 3\n  cols: 3\n  data: [910.0", "  rows: 2\n  cols: 3\n  data: [910.0"),
+            "rows: 3, cols: 3",
+        ),
         (CALIBRATION_YAML.replace("0.0, 0.0, 1.0]\ndistortion", "0.0, 1.0]\ndistortion"), "9 numbers"),
         (CALIBRATION_YAML.replace("image_width: 1280", "image_width: wide"), "integers"),
         ("camera_matrix: [unclosed\n", "not valid YAML"),
@@ -131,6 +135,7 @@ def test_camera_calibration_yaml_errors_name_the_file_and_the_problem(tmp_path, 
 
 
 # --- sensor depth -------------------------------------------------------------------------------
+
 
 def test_sensor_encodings_16uc1_millimetres_and_32fc1_metres_with_invalid_readings():
     mm = np.array([[0, 1000], [1234, 65535]], dtype=np.uint16)

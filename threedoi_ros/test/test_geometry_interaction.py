@@ -14,6 +14,7 @@ from threedoi_ros.geometry import (
     Intrinsics,
     LiftSettings,
     Plane,
+    RotationAxis,
     fit_plane,
     lift_axis,
     lift_interaction,
@@ -21,7 +22,6 @@ from threedoi_ros.geometry import (
     metric_depth,
     rotation_motion,
     translation_motion,
-    RotationAxis,
 )
 
 from geometry_scenes import assert_finite, door, drawer_front, noisy, planar_part, rotate_about, with_depth
@@ -51,8 +51,14 @@ def opening_end(part, point_m: np.ndarray, angle_rad: float) -> np.ndarray:
 def lift_door(part, **kwargs):
     handle_px = part.pixel(part.point(*HANDLE))
     return lift_interaction(
-        part.mask, part.depth_m, part.intrinsics, "rotation",
-        affordance=part.affordance_at(handle_px), axis_segment_px=part.hinge_segment_px(), movable="one_hand", **kwargs,
+        part.mask,
+        part.depth_m,
+        part.intrinsics,
+        "rotation",
+        affordance=part.affordance_at(handle_px),
+        axis_segment_px=part.hinge_segment_px(),
+        movable="one_hand",
+        **kwargs,
     )
 
 
@@ -62,7 +68,9 @@ CLEAN = dict(normal_deg=0.2, axis_deg=0.2, axis_m=0.005, grasp_m=0.01, end_m=0.0
 NOISY = dict(normal_deg=0.5, axis_deg=0.5, axis_m=0.01, grasp_m=0.015, end_m=0.02)
 
 
-@pytest.mark.parametrize("sigma,outliers,tol", [(0.0, 0.0, CLEAN), (0.01, 0.10, NOISY)], ids=["exact", "noise+outliers"])
+@pytest.mark.parametrize(
+    "sigma,outliers,tol", [(0.0, 0.0, CLEAN), (0.01, 0.10, NOISY)], ids=["exact", "noise+outliers"]
+)
 def test_door_plane_hinge_grasp_and_path_end(sigma, outliers, tol):
     truth = door()
     part = noisy(truth, sigma, outliers) if sigma else truth
@@ -104,7 +112,9 @@ def test_door_motion_is_a_rigid_rotation_about_the_axis():
         np.testing.assert_allclose(rotation @ axis.direction, axis.direction, atol=1e-12)  # the axis stays put
         moved = motion.part_points_m[k].astype(np.float64)
         radius = np.linalg.norm(np.cross(points - axis.point_m, axis.direction), axis=1)
-        np.testing.assert_allclose(np.linalg.norm(np.cross(moved - axis.point_m, axis.direction), axis=1), radius, atol=1e-5)
+        np.testing.assert_allclose(
+            np.linalg.norm(np.cross(moved - axis.point_m, axis.direction), axis=1), radius, atol=1e-5
+        )
     free_edge = int(np.argmax(np.linalg.norm(np.cross(points - axis.point_m, axis.direction), axis=1)))
     assert result.plane.signed_distance_m(motion.part_points_m[1][free_edge])[0] > 0.05  # off the surface, camera side
 
@@ -121,12 +131,18 @@ def test_settings_choose_steps_and_maximum_opening():
         LiftSettings(max_translation_m=0.0)
 
 
-@pytest.mark.parametrize("sigma,outliers,normal_deg,end_m", [(0.0, 0.0, 0.2, 0.005), (0.01, 0.10, 1.5, 0.015)], ids=["exact", "noise+outliers"])
+@pytest.mark.parametrize(
+    "sigma,outliers,normal_deg,end_m",
+    [(0.0, 0.0, 0.2, 0.005), (0.01, 0.10, 1.5, 0.015)],
+    ids=["exact", "noise+outliers"],
+)
 def test_drawer_slides_out_along_its_known_normal(sigma, outliers, normal_deg, end_m):
     truth = drawer_front()
     part = noisy(truth, sigma, outliers) if sigma else truth
     knob = truth.point(0.0, 0.0)
-    result = lift_interaction(part.mask, part.depth_m, part.intrinsics, "translation", affordance=truth.affordance_at(truth.pixel(knob)))
+    result = lift_interaction(
+        part.mask, part.depth_m, part.intrinsics, "translation", affordance=truth.affordance_at(truth.pixel(knob))
+    )
     assert result.complete and result.axis is None
     assert_finite(result)
     assert angle_deg(result.direction, truth.normal) < normal_deg and result.direction @ truth.normal > 0
@@ -137,7 +153,11 @@ def test_drawer_slides_out_along_its_known_normal(sigma, outliers, normal_deg, e
     np.testing.assert_allclose(motion.amounts, np.linspace(0, 0.40, 10))
     assert np.linalg.norm(result.grasp.point_m - knob) < end_m
     assert np.linalg.norm(motion.grasp_path_m[-1] - (knob + 0.40 * truth.normal)) < end_m
-    np.testing.assert_allclose(motion.part_points_m[-1] - motion.part_points_m[0], np.broadcast_to(0.40 * result.direction, (len(result.points_m), 3)), atol=1e-5)
+    np.testing.assert_allclose(
+        motion.part_points_m[-1] - motion.part_points_m[0],
+        np.broadcast_to(0.40 * result.direction, (len(result.points_m), 3)),
+        atol=1e-5,
+    )
 
 
 def test_freeform_gives_the_grasp_point_only_and_fixture_no_motion():
@@ -145,7 +165,9 @@ def test_freeform_gives_the_grasp_point_only_and_fixture_no_motion():
     free = lift_interaction(part.mask, part.depth_m, part.intrinsics, "freeform")
     assert free.complete and free.grasp is not None and free.plane is not None
     assert free.axis is None and free.direction is None and free.motion is None
-    fixture = lift_interaction(part.mask, part.depth_m, part.intrinsics, "rotation", axis_segment_px=part.hinge_segment_px(), movable="fixture")
+    fixture = lift_interaction(
+        part.mask, part.depth_m, part.intrinsics, "rotation", axis_segment_px=part.hinge_segment_px(), movable="fixture"
+    )
     assert fixture.complete and fixture.motion is None and fixture.axis is None
     assert_finite(free)
     assert_finite(fixture)
@@ -198,6 +220,7 @@ def test_lifting_a_predictor_result_with_default_intrinsics(tiny_predictor, phot
 
 # --- degenerate cases: a reason, never NaN ------------------------------------------------------
 
+
 def _assert_flagged(result, needle: str) -> None:
     assert not result.complete and needle in result.reason
     assert result.motion is None and result.axis is None
@@ -206,7 +229,9 @@ def _assert_flagged(result, needle: str) -> None:
 
 def test_empty_mask():
     part = door()
-    result = lift_interaction(np.zeros_like(part.mask), part.depth_m, part.intrinsics, "rotation", axis_segment_px=part.hinge_segment_px())
+    result = lift_interaction(
+        np.zeros_like(part.mask), part.depth_m, part.intrinsics, "rotation", axis_segment_px=part.hinge_segment_px()
+    )
     _assert_flagged(result, "empty mask")
     assert result.points_m.shape == (0, 3) and result.plane is None and result.grasp is None
 
@@ -217,7 +242,9 @@ def test_invalid_depth_in_the_mask(bad):
     depth = part.depth_m.copy()
     depth[part.mask] = bad
     handle_px = part.pixel(part.point(*HANDLE))
-    result = lift_interaction(part.mask, depth, part.intrinsics, "translation", affordance=part.affordance_at(handle_px))
+    result = lift_interaction(
+        part.mask, depth, part.intrinsics, "translation", affordance=part.affordance_at(handle_px)
+    )
     _assert_flagged(result, "valid depth")
     assert result.grasp.source == "affordance" and result.grasp.point_m is None  # no depth there either
 
@@ -303,6 +330,7 @@ def test_bad_inputs_raise_with_the_reason():
 
 
 # --- the pieces on their own --------------------------------------------------------------------
+
 
 def test_plane_fit_with_outliers_is_oriented_to_the_camera_and_deterministic():
     rng = np.random.default_rng(5)

@@ -14,8 +14,11 @@ from hypothesis.extra import numpy as hnp
 
 from threedoi_ros.dataset.annotation import MAX_INSTANCES, MAX_POLYGON_POINTS, DatasetError, parse_entry
 from threedoi_ros.inference.preprocess import InputLimits, validate_image, validate_points
+from threedoi_ros.io.images import ImageFileError, read_rgb, write_image_file
 
 from conftest import PHOTOS
+
+pytestmark = pytest.mark.usefixtures("subnormal_floats")
 
 numbers = st.one_of(
     st.floats(allow_nan=True, allow_infinity=True), st.integers(min_value=-(10**400), max_value=10**400), st.booleans()
@@ -105,3 +108,12 @@ def test_dataset_entries_with_too_many_instances_or_polygon_points_are_refused()
         DatasetError, match=f"a polygon of {MAX_POLYGON_POINTS + 1} points, more than {MAX_POLYGON_POINTS}"
     ):
         parse_entry(_entry([fixture], MAX_POLYGON_POINTS + 1), 0)
+
+
+def test_an_image_file_declaring_more_pixels_than_allowed_is_refused_before_decoding(tmp_path):
+    path = tmp_path / "wide.png"
+    write_image_file(path, np.zeros((100, 120, 3), np.uint8))
+    with pytest.raises(ImageFileError, match="120x100 image is more than the 5000 pixels allowed") as refused:
+        read_rgb(path, max_pixels=5000)
+    assert str(path) in str(refused.value)
+    assert read_rgb(path).shape == (100, 120, 3)

@@ -6,7 +6,6 @@ starts the node from install/ with the same namespace, parameters file and remap
 from __future__ import annotations
 
 import ast
-from pathlib import Path
 
 import yaml
 
@@ -18,7 +17,11 @@ LAUNCH = REPO / "launch" / "interaction.launch.py"
 
 
 def _calls(tree: ast.AST, name: str) -> list[ast.Call]:
-    return [n for n in ast.walk(tree) if isinstance(n, ast.Call) and getattr(n.func, "id", getattr(n.func, "attr", None)) == name]
+    return [
+        n
+        for n in ast.walk(tree)
+        if isinstance(n, ast.Call) and getattr(n.func, "id", getattr(n.func, "attr", None)) == name
+    ]
 
 
 def _keywords(call: ast.Call) -> dict[str, ast.expr]:
@@ -41,7 +44,11 @@ def test_the_launch_file_defines_a_launch_description_and_is_installed():
     assert 'glob("launch/*.launch.py")' in setup and "share/{PACKAGE}/launch" in setup
     (node,) = _calls(tree, "Node")
     kw = _keywords(node)
-    assert (ast.literal_eval(kw["package"]), ast.literal_eval(kw["executable"]), ast.literal_eval(kw["name"])) == ("threedoi_ros", "interaction_node", "interaction_node")
+    assert (ast.literal_eval(kw["package"]), ast.literal_eval(kw["executable"]), ast.literal_eval(kw["name"])) == (
+        "threedoi_ros",
+        "interaction_node",
+        "interaction_node",
+    )
     assert "interaction_node = nodes.interaction_node:main" in setup
 
 
@@ -53,7 +60,9 @@ def test_every_input_is_a_remappable_argument_and_every_argument_is_used():
     assert set(inputs) | {"image/compressed"} == set(parameters.INPUT_TOPICS)  # the compressed one follows `image`
     for name, default in inputs.items():
         assert name in declared and default == name  # by default the node's own relative names
-    used = {ast.literal_eval(c.args[0]) for c in _calls(tree, "LaunchConfiguration") if isinstance(c.args[0], ast.Constant)}
+    used = {
+        ast.literal_eval(c.args[0]) for c in _calls(tree, "LaunchConfiguration") if isinstance(c.args[0], ast.Constant)
+    }
     used |= set(inputs)  # remapped in a comprehension over INPUTS
     assert set(declared) <= used and {"namespace", "params_file", "image_transport"} <= set(declared)
 
@@ -63,7 +72,10 @@ def test_the_image_transport_argument_is_the_node_parameter():
     declared = {ast.literal_eval(c.args[0]): _keywords(c) for c in _calls(tree, "DeclareLaunchArgument")}
     spec = {s.name: s for s in parameters.SPECS}["image_transport"]
     transport = declared["image_transport"]
-    assert ast.literal_eval(transport["choices"]) == list(spec.choices) and ast.literal_eval(transport["default_value"]) == spec.default
+    assert (
+        ast.literal_eval(transport["choices"]) == list(spec.choices)
+        and ast.literal_eval(transport["default_value"]) == spec.default
+    )
     (node,) = _calls(tree, "Node")
     params = _keywords(node)["parameters"]
     overrides = [e for e in params.elts if isinstance(e, ast.Dict)]

@@ -11,9 +11,9 @@ import pytest
 import torch
 from torch.nn import functional as F
 
+from threedoi_ros.dataset import affordance_map, polygon_mask
 from threedoi_ros.evaluation import metrics
 from threedoi_ros.heads import encode_axis
-from threedoi_ros.dataset import affordance_map, polygon_mask
 
 # ---------------------------------------------------------------- box and mask IoU
 
@@ -281,7 +281,10 @@ def _t_angle_to_xyxy(angle, center):
 
 
 def _t_ea(src, tgt):
-    se = 1 - torch.sqrt(((src[:, 0] + src[:, 2]) / 2 - (tgt[:, 0] + tgt[:, 2]) / 2) ** 2 + ((src[:, 1] + src[:, 3]) / 2 - (tgt[:, 1] + tgt[:, 3]) / 2) ** 2)
+    se = 1 - torch.sqrt(
+        ((src[:, 0] + src[:, 2]) / 2 - (tgt[:, 0] + tgt[:, 2]) / 2) ** 2
+        + ((src[:, 1] + src[:, 3]) / 2 - (tgt[:, 1] + tgt[:, 3]) / 2) ** 2
+    )
     se = se.clamp(min=0)
     a1 = torch.atan((src[:, 1] - src[:, 3]) / (src[:, 0] - src[:, 2] + 1e-5))
     a2 = torch.atan((tgt[:, 1] - tgt[:, 3]) / (tgt[:, 0] - tgt[:, 2] + 1e-5))
@@ -336,7 +339,9 @@ def test_depth_matches_the_authors_formulas_on_random_data():
     gt = torch.from_numpy(rng.uniform(0.3, 6.0, size=(768, 1024)).astype(np.float32))
     gt[:50] = -1.0
     gt[50:60] = 0.0
-    clamped = F.interpolate(pred.clamp(min=1e-5, max=1.0), size=gt.shape, mode="bilinear", align_corners=False)[0, 0].numpy()
+    clamped = F.interpolate(pred.clamp(min=1e-5, max=1.0), size=gt.shape, mode="bilinear", align_corners=False)[
+        0, 0
+    ].numpy()
     fit = (gt.numpy() > 1e-8) & (clamped > 1e-8)
     a, b = np.polyfit(clamped[fit], gt.numpy()[fit], deg=1)
     valid = gt > 0

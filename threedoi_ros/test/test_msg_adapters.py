@@ -13,14 +13,14 @@ from sensor_msgs.msg import CameraInfo, CompressedImage, Image
 from std_msgs.msg import Header
 from visualization_msgs.msg import Marker
 
-import geometry_scenes as scenes
 from msg_adapters import camera_info, evaluation, image, interaction_msgs, interactions, markers, queries
 from msg_adapters.messages import make_message
 from nodes import parameters
+from threedoi_ros.geometry import lift_interaction
 from threedoi_ros.inference.frame import FrameAnswer, Lifted, answer_frame
 from threedoi_ros.render.overlay import label_image
-from threedoi_ros.geometry import lift_interaction
 
+import geometry_scenes as scenes
 from conftest import REPO
 
 HEADER = Header(stamp=Time(sec=12, nanosec=345), frame_id="camera_color_optical_frame")
@@ -33,8 +33,13 @@ def _rgb(h: int = 6, w: int = 9) -> np.ndarray:
 @pytest.mark.parametrize("encoding", ["rgb8", "bgr8", "rgba8", "bgra8", "mono8"])
 def test_every_colour_encoding_decodes_to_rgb(encoding):
     rgb = _rgb()
-    channels = {"rgb8": rgb, "bgr8": rgb[..., ::-1], "rgba8": np.dstack([rgb, np.full(rgb.shape[:2], 7, np.uint8)]),
-                "bgra8": np.dstack([rgb[..., ::-1], np.full(rgb.shape[:2], 7, np.uint8)]), "mono8": rgb[..., 0]}[encoding]
+    channels = {
+        "rgb8": rgb,
+        "bgr8": rgb[..., ::-1],
+        "rgba8": np.dstack([rgb, np.full(rgb.shape[:2], 7, np.uint8)]),
+        "bgra8": np.dstack([rgb[..., ::-1], np.full(rgb.shape[:2], 7, np.uint8)]),
+        "mono8": rgb[..., 0],
+    }[encoding]
     data = np.ascontiguousarray(channels)
     pad = 3  # rows padded beyond width * pixel size, as cameras do
     row = data.reshape(data.shape[0], -1)
@@ -65,7 +70,9 @@ def test_writers_round_trip_for_rclpy_and_rosbags_classes():
     from rosbags.typesys import Stores, get_typestore
 
     store = get_typestore(Stores.ROS2_JAZZY)
-    bag_header = store.types["std_msgs/msg/Header"](stamp=store.types["builtin_interfaces/msg/Time"](sec=1, nanosec=2), frame_id="cam")
+    bag_header = store.types["std_msgs/msg/Header"](
+        stamp=store.types["builtin_interfaces/msg/Time"](sec=1, nanosec=2), frame_id="cam"
+    )
     rgb = _rgb(5, 7)
     for header, cls in ((HEADER, Image), (bag_header, store.types["sensor_msgs/msg/Image"])):
         msg = image.array_to_image(rgb, "rgb8", header, cls)
@@ -83,7 +90,7 @@ def test_compressed_images_both_ways():
     np.testing.assert_array_equal(image.compressed_to_rgb(png), rgb)
     jpeg = image.rgb_to_compressed(rgb, "jpeg", HEADER, CompressedImage)
     assert image.compressed_to_rgb(jpeg).shape == (16, 20, 3)
-    with pytest.raises(ValueError, match="could not be decoded"):
+    with pytest.raises(ValueError, match="truncated JPEG"):
         image.compressed_to_rgb(CompressedImage(format="jpeg", data=b"\xff\xd8 not a jpeg"))
     with pytest.raises(ValueError, match="unsupported compressed format"):
         image.compressed_to_rgb(CompressedImage(format="tiff", data=b"x"))
@@ -127,7 +134,11 @@ def test_make_message_converts_bytes_for_rosbags_only():
     from rosbags.typesys import Stores, get_typestore
 
     store = get_typestore(Stores.ROS2_JAZZY)
-    bag_msg = make_message(store.types["std_msgs/msg/UInt8MultiArray"], layout=store.types["std_msgs/msg/MultiArrayLayout"](dim=[], data_offset=0), data=b"\x01\x02")
+    bag_msg = make_message(
+        store.types["std_msgs/msg/UInt8MultiArray"],
+        layout=store.types["std_msgs/msg/MultiArrayLayout"](dim=[], data_offset=0),
+        data=b"\x01\x02",
+    )
     assert isinstance(bag_msg.data, np.ndarray) and bag_msg.data.tolist() == [1, 2]
 
 
@@ -137,7 +148,9 @@ def answered(tiny_predictor, photos) -> FrameAnswer:
     rgb = photos["AR_0Mi_dDnmF2Y_6_2610_15.jpg"]
     depth_mm = np.full(rgb.shape[:2], 2000, np.uint16)
     depth_mm[:, :640] = 1500
-    return answer_frame(tiny_predictor, rgb, np.array([[640.0, 360.0], [100.0, 600.0], [1200.0, 80.0]]), sensor_depth=depth_mm)
+    return answer_frame(
+        tiny_predictor, rgb, np.array([[640.0, 360.0], [100.0, 600.0], [1200.0, 80.0]]), sensor_depth=depth_mm
+    )
 
 
 def test_label_image_resolves_overlaps_by_logit(answered):
@@ -149,28 +162,48 @@ def test_label_image_resolves_overlaps_by_logit(answered):
     np.testing.assert_array_equal(labels[inside], np.argmax(logits, axis=0)[inside] + 1)
     np.testing.assert_array_equal(label_image(answered.results[:1]), np.where(answered.results[0].mask, 1, 0))
     first = answered.results[0]
-    np.testing.assert_array_equal(label_image([first, first]), np.where(first.mask, 1, 0))  # a tie: the first query wins
+    np.testing.assert_array_equal(
+        label_image([first, first]), np.where(first.mask, 1, 0)
+    )  # a tie: the first query wins
     with pytest.raises(ValueError, match="at least one query"):
         label_image([])
 
 
 def test_interactions_json_document(answered):
-    doc = json.loads(interactions.interactions_json(answered, HEADER, {"device": "cpu", "precision": "fp32"}, latency_s=0.25))
+    doc = json.loads(
+        interactions.interactions_json(answered, HEADER, {"device": "cpu", "precision": "fp32"}, latency_s=0.25)
+    )
     assert doc["schema"] == "threedoi_ros/interactions" and doc["version"] == 1
     assert doc["stamp"] == {"sec": 12, "nanosec": 345} and doc["frame_id"] == "camera_color_optical_frame"
     assert doc["image"] == {"width": 1280, "height": 720} and doc["camera"]["source"] == "default"
-    assert doc["depth"]["metric"] is True and doc["depth"]["source"] == "depth_image" and doc["depth"]["valid_pixels"] == 1280 * 720
+    assert (
+        doc["depth"]["metric"] is True
+        and doc["depth"]["source"] == "depth_image"
+        and doc["depth"]["valid_pixels"] == 1280 * 720
+    )
     assert [q["index"] for q in doc["queries"]] == [1, 2, 3]
-    for q, r, l in zip(doc["queries"], answered.results, answered.lifted):
+    for q, r, lift in zip(doc["queries"], answered.results, answered.lifted):
         assert q["point"] == [round(v, 2) for v in r.point]
         assert q["movable"]["label"] == r.movable.label
-        assert set(q) >= {"box", "axis_segment", "affordance_peak", "grasp", "surface_normal", "axis_3d", "translation_direction", "motion", "note"}
-        if l.interaction is not None and l.interaction.grasp is not None:
+        assert set(q) >= {
+            "box",
+            "axis_segment",
+            "affordance_peak",
+            "grasp",
+            "surface_normal",
+            "axis_3d",
+            "translation_direction",
+            "motion",
+            "note",
+        }
+        if lift.interaction is not None and lift.interaction.grasp is not None:
             assert len(q["grasp"]["point_m"]) == 3 and q["grasp"]["source"] in ("affordance", "mask_centroid")
 
 
 def _close(a, b, digits: int) -> bool:
-    return np.allclose(np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64), atol=0.6 * 10.0**-digits, rtol=1e-6)
+    return np.allclose(
+        np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64), atol=0.6 * 10.0**-digits, rtol=1e-6
+    )
 
 
 @pytest.mark.parametrize("which", ["photo", "scenes"])
@@ -184,10 +217,19 @@ def test_typed_interactions_hold_what_the_json_holds(which, answered, tiny_predi
     doc = interactions.interactions_document(answer, HEADER, model, latency_s=0.25)
     msg = interaction_msgs.interaction_array(answer, HEADER, model, 0.25)
     assert msg.header == HEADER and (msg.width, msg.height) == (doc["image"]["width"], doc["image"]["height"])
-    assert (msg.camera_source, msg.fx, msg.fy, msg.cx, msg.cy) == tuple(doc["camera"][k] for k in ("source", "fx", "fy", "cx", "cy"))
+    assert (msg.camera_source, msg.fx, msg.fy, msg.cx, msg.cy) == tuple(
+        doc["camera"][k] for k in ("source", "fx", "fy", "cx", "cy")
+    )
     d = doc["depth"]
-    assert (msg.depth_metric, msg.depth_source, msg.depth_valid_pixels, msg.depth_note) == (d["metric"], d["source"], d["valid_pixels"], d["note"] or "")
-    assert _close([msg.depth_scale, msg.depth_shift_m, msg.depth_residual_m], [d["scale"], d["shift_m"], d["residual_m"]], 5)
+    assert (msg.depth_metric, msg.depth_source, msg.depth_valid_pixels, msg.depth_note) == (
+        d["metric"],
+        d["source"],
+        d["valid_pixels"],
+        d["note"] or "",
+    )
+    assert _close(
+        [msg.depth_scale, msg.depth_shift_m, msg.depth_residual_m], [d["scale"], d["shift_m"], d["residual_m"]], 5
+    )
     assert (msg.device, msg.precision, round(msg.latency_s, 4)) == ("cpu", "fp32", doc["latency_s"])
     assert len(msg.interactions) == len(doc["queries"])
     complete = 0
@@ -199,8 +241,12 @@ def test_typed_interactions_hold_what_the_json_holds(which, answered, tiny_predi
             assert c.label == q[head]["label"] and list(c.classes) == list(q[head]["probs"])
             assert _close(c.probabilities, list(q[head]["probs"].values()), 6)
         assert _close(it.box, q["box"], 2) and _close(it.box_normalized, q["box_normalized"], 6)
-        assert it.has_axis == (q["axis_segment"] is not None) and (not it.has_axis or _close(it.axis_2d, q["axis_segment"], 2))
-        assert _close(it.axis_params, q["axis_params"], 6) and _close([it.affordance_peak.x, it.affordance_peak.y], q["affordance_peak"], 2)
+        assert it.has_axis == (q["axis_segment"] is not None) and (
+            not it.has_axis or _close(it.axis_2d, q["axis_segment"], 2)
+        )
+        assert _close(it.axis_params, q["axis_params"], 6) and _close(
+            [it.affordance_peak.x, it.affordance_peak.y], q["affordance_peak"], 2
+        )
         assert _close(it.affordance_max, q["affordance_max"], 6) and it.mask_area == q["mask_area"]
         grasp = q["grasp"]
         assert it.grasp_source == ("" if grasp is None else grasp["source"])
@@ -217,11 +263,17 @@ def test_typed_interactions_hold_what_the_json_holds(which, answered, tiny_predi
             assert _close([it.axis_direction.x, it.axis_direction.y, it.axis_direction.z], q["axis_3d"]["direction"], 4)
         assert it.has_sliding_direction == (q["translation_direction"] is not None)
         if it.has_sliding_direction:
-            assert _close([it.sliding_direction.x, it.sliding_direction.y, it.sliding_direction.z], q["translation_direction"], 4)
+            assert _close(
+                [it.sliding_direction.x, it.sliding_direction.y, it.sliding_direction.z], q["translation_direction"], 4
+            )
         motion = q["motion"]
-        assert it.motion_type == ("" if motion is None else motion["type"]) and it.path_unit == ("" if motion is None else motion["unit"])
+        assert it.motion_type == ("" if motion is None else motion["type"]) and it.path_unit == (
+            "" if motion is None else motion["unit"]
+        )
         if motion is not None:
-            assert _close([[p.x, p.y, p.z] for p in it.grasp_path], motion["grasp_path_m"], 4) and _close(it.path_amounts, motion["amounts"], 4)
+            assert _close([[p.x, p.y, p.z] for p in it.grasp_path], motion["grasp_path_m"], 4) and _close(
+                it.path_amounts, motion["amounts"], 4
+            )
         assert it.note == (q["note"] or "")
         complete += it.has_grasp and (it.has_rotation_axis or it.has_sliding_direction) and bool(it.grasp_path)
     if which == "scenes":
@@ -239,8 +291,21 @@ def _scene_answer(tiny_predictor, photos) -> FrameAnswer:
     results = tiny_predictor.predict_image(photos["AR_0Mi_dDnmF2Y_6_2610_15.jpg"], [[100.0, 100.0], [200.0, 200.0]])
     door, drawer = scenes.door(), scenes.drawer_front()
     lifted = [
-        Lifted(lift_interaction(door.mask, door.depth_m, door.intrinsics, "rotation", affordance=door.affordance_at(door.pixel(door.point(0.4, 0.0))), axis_segment_px=door.hinge_segment_px(), movable="one_hand"), None),
-        Lifted(lift_interaction(drawer.mask, drawer.depth_m, drawer.intrinsics, "translation", movable="one_hand"), None),
+        Lifted(
+            lift_interaction(
+                door.mask,
+                door.depth_m,
+                door.intrinsics,
+                "rotation",
+                affordance=door.affordance_at(door.pixel(door.point(0.4, 0.0))),
+                axis_segment_px=door.hinge_segment_px(),
+                movable="one_hand",
+            ),
+            None,
+        ),
+        Lifted(
+            lift_interaction(drawer.mask, drawer.depth_m, drawer.intrinsics, "translation", movable="one_hand"), None
+        ),
     ]
     return FrameAnswer(results, lifted, None, door.intrinsics, None)
 
@@ -253,7 +318,9 @@ def test_markers_per_query_and_kind_after_deleteall(tiny_predictor, photos):
     assert set(by_ns) == {f"query_{k}/{kind}" for k in (1, 2) for kind in ("points", "grasp", "axis", "path", "label")}
     for m in array.markers[1:]:
         assert m.header.frame_id == HEADER.frame_id and m.header.stamp == HEADER.stamp
-        assert m.id == int(m.ns.split("/")[0].split("_")[1]) and m.lifetime.sec == 2 and m.lifetime.nanosec == 500_000_000
+        assert (
+            m.id == int(m.ns.split("/")[0].split("_")[1]) and m.lifetime.sec == 2 and m.lifetime.nanosec == 500_000_000
+        )
     door_axis = by_ns["query_1/axis"]
     assert door_axis.type == Marker.ARROW
     d = np.array([[p.x, p.y, p.z] for p in door_axis.points])
@@ -281,7 +348,9 @@ def test_evaluation_output_round_trips_exactly(answered, tiny_predictor):
 
 
 def test_config_file_lists_every_parameter_with_its_default():
-    tree = yaml.safe_load((REPO / "config" / "interaction_node.yaml").read_text())["/**/interaction_node"]["ros__parameters"]
+    tree = yaml.safe_load((REPO / "config" / "interaction_node.yaml").read_text())["/**/interaction_node"][
+        "ros__parameters"
+    ]
 
     def lookup(name: str):
         node = tree

@@ -6,11 +6,12 @@ import numpy as np
 import pytest
 import torch
 
-import reference as ref
 from threedoi_ros.checkpoint import read_state_dict, synthetic_state_dict
 from threedoi_ros.network.config import TINY, VIT_B
 from threedoi_ros.network.image_encoder import Block
 from threedoi_ros.network.model import ThreeDOINet
+
+import reference as ref
 
 
 @pytest.fixture(scope="module")
@@ -36,7 +37,15 @@ def test_depth_matches_reference(tiny_reference):
     np.testing.assert_allclose(predictor.depth, expected["depth"], atol=1e-4, rtol=1e-3)
 
 
-@pytest.mark.parametrize("head,attr", [("movable_embed", "movable"), ("rigid_embed", "rigid"), ("kinematic_embed", "articulation"), ("action_embed", "action")])
+@pytest.mark.parametrize(
+    "head,attr",
+    [
+        ("movable_embed", "movable"),
+        ("rigid_embed", "rigid"),
+        ("kinematic_embed", "articulation"),
+        ("action_embed", "action"),
+    ],
+)
 def test_property_logits_match_reference(tiny_reference, head, attr):
     _, results, expected = tiny_reference
     for r, q in zip(results, expected["queries"]):
@@ -65,7 +74,7 @@ def _block_pair(config, index: int, seed: int):
     prefix = f"image_encoder.blocks.{index}."
     window = 0 if index in config.global_attn_indexes else config.window_size
     block = Block(config.embed_dim, config.num_heads, config.mlp_ratio, window, config.grid_size)
-    block.load_state_dict({k[len(prefix):]: v for k, v in sd.items() if k.startswith(prefix)})
+    block.load_state_dict({k[len(prefix) :]: v for k, v in sd.items() if k.startswith(prefix)})
     numpy_sd = {k: v.double().numpy() for k, v in sd.items() if k.startswith(prefix)}
     return block.eval(), numpy_sd, window
 

@@ -1,127 +1,79 @@
 """The interaction node as a separate process, started from the colcon install as `ros2 run`
 would, talking over Fast DDS: real photos in, every output checked, the service called, and the
-node kept serving through floods, bad requests and signals.
-
-Outputs are computed only for listeners, so before a test asks anything it waits until the node
-itself reports (diagnostics, "outputs subscribed") every output the test subscribed to: waiting
-for the test's side of the match alone would race the node's side."""
+node kept serving through floods, bad requests and signals (the waiting helpers: ros_helpers)."""
 
 from __future__ import annotations
 
-import contextlib
 import json
 import re
 import signal
 import time
-from collections.abc import Iterator
 
 import cv2
 import numpy as np
 import pytest
 import yaml
-from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import Point, Point32, PointStamped, PolygonStamped
 from lifecycle_msgs.msg import Transition
 from lifecycle_msgs.srv import ChangeState, GetState
+from rclpy.qos import QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import CameraInfo, CompressedImage, Image
 from std_msgs.msg import Header, String
-from threedoi_msgs.msg import InteractionArray
-from threedoi_msgs.srv import QueryInteractions
 from visualization_msgs.msg import Marker, MarkerArray
 
 from msg_adapters.image import array_to_image, rgb_to_compressed
 from nodes import parameters
 from nodes.launcher import NodeProcess
-from rclpy.qos import QoSProfile, ReliabilityPolicy
-from ros_helpers import Client, install_env, new_domain_id
+from threedoi_msgs.msg import InteractionArray
+from threedoi_msgs.srv import QueryInteractions
 
 from conftest import PHOTOS, REPO, load_rgb
+from ros_helpers import (
+    BASE,
+    FRAME,
+    JSON,
+    OUT,
+    Client,
+    answered,
+    diagnostic,
+    diagnostics_values,
+    header,
+    install_env,
+    interactions_for,
+    new_domain_id,
+    running_node,
+    seen_frames,
+    wait_ready,
+)
 
 pytestmark = pytest.mark.ros
 
 PHOTO = load_rgb(next(p for p in PHOTOS if p.name.startswith("AR_0Mi")))  # 1280 x 720
-FRAME = "camera_color_optical_frame"
-BASE = {"checkpoint": "synthetic:tiny", "precision": "fp32", "image_reliability": "reliable", "diagnostics_period": 0.5}
-OUT = "/interaction_node/"
-
-
-def header(sec: int, nanosec: int = 0) -> Header:
-    return Header(stamp=Time(sec=sec, nanosec=nanosec), frame_id=FRAME)
-
-
-JSON = OUT + "interactions/json"
-
-
-def interactions_for(client: Client) -> list[dict]:
-    """The JSON answers received so far (tests that read answers subscribe to ~/interactions/json)."""
-    return [json.loads(m.data) for m in client.received.get(JSON, [])]
-
-
-@contextlib.contextmanager
-def running_node(**params: object) -> Iterator[tuple[NodeProcess, Client]]:
-    domain = new_domain_id()
-    env = install_env() | {"ROS_DOMAIN_ID": str(domain)}
-    node = NodeProcess(BASE | params, env=env)
-    client = Client(domain)
-    client.collect(DiagnosticArray, "/diagnostics")
-    try:
-        yield node, client
-    finally:
-        client.close()
-        node.stop()
-
-
-def diagnostics_values(client: Client) -> dict[str, str]:
-    """The node's latest diagnostics values ({} before the first message)."""
-    arrays = client.received.get("/diagnostics", [])
-    return {kv.key: kv.value for kv in arrays[-1].status[0].values} if arrays else {}
-
-
-def diagnostic(client: Client, key: str) -> int:
-    """The node's latest published count for `key` (0 before the first diagnostics message, or
-    for a "published <output>" count of an output never published)."""
-    return int(diagnostics_values(client).get(key, 0))
-
-
-def subscribed_outputs(client: Client) -> set[str]:
-    """The node's outputs the test subscribed to, by output name (~/overlay/compressed -> overlay_compressed)."""
-    return {topic[len(OUT):].replace("/", "_") for topic in client.received if topic.startswith(OUT)}
-
-
-def wait_ready(node: NodeProcess, client: Client, publisher, timeout: float = 60.0) -> None:
-    """Until the node subscribes to `publisher` and reports each of the test's subscriptions to its outputs."""
-    def ready() -> bool:
-        listed = diagnostics_values(client).get("outputs subscribed")
-        return publisher.get_subscription_count() > 0 and listed is not None and subscribed_outputs(client) <= set(listed.split(", "))
-
-    assert client.spin_until(ready, timeout), node.output()
-
-
-def seen_frames(client: Client, n: int, timeout: float = 30.0) -> None:
-    """Wait until the node has taken in `n` frames, so that a click (which means "the latest
-    image") has an image to apply to."""
-    assert client.spin_until(lambda: diagnostic(client, "frames in") >= n, timeout)
-
-
-def answered(client: Client, n: int, timeout: float = 60.0) -> list[dict]:
-    assert client.spin_until(lambda: len(client.received.get(JSON, [])) >= n, timeout)
-    return interactions_for(client)
 
 
 def camera_info(width: int = 1280, height: int = 720, sec: int = 0) -> CameraInfo:
-    return CameraInfo(header=header(sec), width=width, height=height, k=[900.0, 0.0, 640.0, 0.0, 900.0, 360.0, 0.0, 0.0, 1.0])
+    return CameraInfo(
+        header=header(sec), width=width, height=height, k=[900.0, 0.0, 640.0, 0.0, 900.0, 360.0, 0.0, 0.0, 1.0]
+    )
 
 
 def test_a_click_is_answered_on_every_output_topic():
     with running_node() as (node, client):
         outputs = {
-            "masks": Image, "affordance": Image, "affordance/color": Image, "depth/relative": Image, "overlay": Image,
-            "overlay/compressed": CompressedImage, "markers": MarkerArray, "interactions": InteractionArray, "interactions/json": String,
+            "masks": Image,
+            "affordance": Image,
+            "affordance/color": Image,
+            "depth/relative": Image,
+            "overlay": Image,
+            "overlay/compressed": CompressedImage,
+            "markers": MarkerArray,
+            "interactions": InteractionArray,
+            "interactions/json": String,
         }
         for name, kind in outputs.items():
             client.collect(kind, OUT + name)
-        metric = client.collect(Image, OUT + "depth")  # only for a depth image: none is sent here
+        metric = client.collect(Image, OUT + "depth/image")  # only for a depth image: none is sent here
         images = client.publisher(Image, "/image")
         infos = client.publisher(CameraInfo, "/camera_info")
         clicks = client.publisher(Point, "/query_point")
@@ -140,7 +92,13 @@ def test_a_click_is_answered_on_every_output_topic():
             if msg_header is not None:
                 assert (msg_header.stamp, msg_header.frame_id) == (stamp.stamp, FRAME), name
         got = {n: client.received[OUT + n][0] for n in outputs}
-        for name, encoding in (("masks", "mono8"), ("affordance", "32FC1"), ("affordance/color", "bgr8"), ("depth/relative", "32FC1"), ("overlay", "bgr8")):
+        for name, encoding in (
+            ("masks", "mono8"),
+            ("affordance", "32FC1"),
+            ("affordance/color", "bgr8"),
+            ("depth/relative", "32FC1"),
+            ("overlay", "bgr8"),
+        ):
             assert (got[name].height, got[name].width, got[name].encoding) == (720, 1280, encoding), name
         labels = np.frombuffer(bytes(got["masks"].data), np.uint8)
         assert set(np.unique(labels)) <= {0, 1} and labels.any()
@@ -157,11 +115,21 @@ def test_a_click_is_answered_on_every_output_topic():
 
         typed: InteractionArray = got["interactions"]
         assert (typed.width, typed.height) == (1280, 720)
-        assert (typed.camera_source, typed.fx, typed.fy, typed.cx, typed.cy) == ("camera_info", 900.0, 900.0, 640.0, 360.0)
+        assert (typed.camera_source, typed.fx, typed.fy, typed.cx, typed.cy) == (
+            "camera_info",
+            900.0,
+            900.0,
+            640.0,
+            360.0,
+        )
         assert typed.depth_metric is False and typed.depth_source == InteractionArray.DEPTH_SOURCE_PRIOR
         (one,) = typed.interactions
         assert one.index == 0 and (one.point.x, one.point.y, one.point.z) == (640.0, 360.0, 0.0)
-        assert one.movable.label in one.movable.classes and list(one.movable.classes) == ["one_hand", "two_hands", "fixture"]
+        assert one.movable.label in one.movable.classes and list(one.movable.classes) == [
+            "one_hand",
+            "two_hands",
+            "fixture",
+        ]
         assert abs(sum(one.movable.probabilities) - 1) < 1e-5 and one.mask_area == int((labels == 1).sum())
 
         doc = json.loads(got["interactions/json"].data)
@@ -191,7 +159,11 @@ def test_stamped_queries_find_their_image():
         poly.polygon.points = [Point32(x=10.0, y=10.0), Point32(x=640.0, y=360.0), Point32(x=1200.0, y=700.0)]
         polygons.publish(poly)  # an older frame than the latest
         (first,) = answered(client, 1)
-        assert first["stamp"]["sec"] == 1 and [q["point"] for q in first["queries"]] == [[10.0, 10.0], [640.0, 360.0], [1200.0, 700.0]]
+        assert first["stamp"]["sec"] == 1 and [q["point"] for q in first["queries"]] == [
+            [10.0, 10.0],
+            [640.0, 360.0],
+            [1200.0, 700.0],
+        ]
 
         points.publish(PointStamped(header=header(3), point=Point(x=50.0, y=60.0)))  # before its image
         points.publish(PointStamped(header=header(99), point=Point(x=5.0, y=6.0)))  # an image that never comes
@@ -205,7 +177,9 @@ def test_stamped_queries_find_their_image():
         third = answered(client, 3)[2]
         assert third["stamp"]["sec"] == 3
         # three answers, two images: the click on the image already encoded reused its embedding
-        assert client.spin_until(lambda: diagnostic(client, "images encoded") == 2 and diagnostic(client, "queries answered") == 3, 10)
+        assert client.spin_until(
+            lambda: diagnostic(client, "images encoded") == 2 and diagnostic(client, "queries answered") == 3, 10
+        )
 
 
 def test_each_image_gets_the_camera_info_with_its_stamp_even_when_it_comes_later():
@@ -229,7 +203,9 @@ def test_each_image_gets_the_camera_info_with_its_stamp_even_when_it_comes_later
         points.publish(PointStamped(header=header(2), point=Point(x=100.0, y=100.0)))
         client.spin_for(1.0)  # the frame is taken in; its camera info has not come yet
         assert len(interactions_for(client)) == 1
-        infos.publish(CameraInfo(header=header(2), width=512, height=512, k=[500.0, 0.0, 256.0, 0.0, 500.0, 256.0, 0.0, 0.0, 1.0]))
+        infos.publish(
+            CameraInfo(header=header(2), width=512, height=512, k=[500.0, 0.0, 256.0, 0.0, 500.0, 256.0, 0.0, 0.0, 1.0])
+        )
         second = answered(client, 2)[1]
         assert second["stamp"]["sec"] == 2
         assert second["camera"] == {"fx": 500.0, "fy": 500.0, "cx": 256.0, "cy": 256.0, "source": "camera_info"}
@@ -242,7 +218,9 @@ def test_each_image_gets_the_camera_info_with_its_stamp_even_when_it_comes_later
         points.publish(PointStamped(header=header(3), point=Point(x=100.0, y=100.0)))
         client.spin_for(1.0)
         started = time.monotonic()
-        assert _transition(client, change, Transition.TRANSITION_DEACTIVATE) and _transition(client, change, Transition.TRANSITION_CLEANUP)
+        assert _transition(client, change, Transition.TRANSITION_DEACTIVATE) and _transition(
+            client, change, Transition.TRANSITION_CLEANUP
+        )
         assert time.monotonic() - started < 60.0  # not the 120 s query_timeout
         assert node.wait_for_output("camera info is for 512x512 images but the image is 512x300", 10), node.output()
 
@@ -256,10 +234,19 @@ def test_bad_input_is_logged_and_skipped_and_the_node_keeps_serving():
         wait_ready(node, client, images)
         good = array_to_image(PHOTO, "rgb8", header(10), Image)
         bad_messages = [
-            (Image(header=header(11), height=4, width=4, encoding="yuv422", step=8, data=bytes(32)), "unsupported image encoding 'yuv422'"),
+            (
+                Image(header=header(11), height=4, width=4, encoding="yuv422", step=8, data=bytes(32)),
+                "unsupported image encoding 'yuv422'",
+            ),
             (Image(header=header(12), height=0, width=0, encoding="rgb8", step=0, data=b""), "image is empty"),
-            (Image(header=header(13), height=720, width=1280, encoding="rgb8", step=3840, data=bytes(3840 * 100)), "truncated or padded"),
-            (Image(header=header(14), height=720, width=1280, encoding="rgb8", step=1000, data=bytes(1000 * 720)), "step 1000 is less than"),
+            (
+                Image(header=header(13), height=720, width=1280, encoding="rgb8", step=3840, data=bytes(3840 * 100)),
+                "truncated or padded",
+            ),
+            (
+                Image(header=header(14), height=720, width=1280, encoding="rgb8", step=1000, data=bytes(1000 * 720)),
+                "step 1000 is less than",
+            ),
         ]
         answers = 0
         for i, (bad, reason) in enumerate(bad_messages):
@@ -270,7 +257,10 @@ def test_bad_input_is_logged_and_skipped_and_the_node_keeps_serving():
             clicks.publish(Point(x=100.0, y=100.0))
             answers += 1
             answered(client, answers)
-        for click, reason in ((Point(x=float("nan"), y=1.0), "not finite"), (Point(x=5000.0, y=1.0), "outside the 1280x720 image")):
+        for click, reason in (
+            (Point(x=float("nan"), y=1.0), "not finite"),
+            (Point(x=5000.0, y=1.0), "outside the 1280x720 image"),
+        ):
             clicks.publish(click)
             assert node.wait_for_output(reason, 20), node.output()
             clicks.publish(Point(x=100.0, y=100.0))
@@ -311,11 +301,16 @@ def test_frames_faster_than_inference_are_dropped_and_the_latest_is_answered():
         assert client.spin_until(lambda: interactions_for(client)[-1]["stamp"]["sec"] == last, 120), node.output()
 
         def settled() -> bool:
-            return diagnostic(client, "frames processed") + diagnostic(client, "frames dropped") == frames and diagnostic(client, "waiting") == 0
+            return (
+                diagnostic(client, "frames processed") + diagnostic(client, "frames dropped") == frames
+                and diagnostic(client, "waiting") == 0
+            )
 
         assert client.spin_until(settled, 60), diagnostics_values(client)  # every tracked frame answered or dropped
         answered_stamps = [d["stamp"]["sec"] for d in interactions_for(client)]
-        assert answered_stamps == sorted(answered_stamps) and len(answered_stamps) == 1 + diagnostic(client, "frames processed")
+        assert answered_stamps == sorted(answered_stamps) and len(answered_stamps) == 1 + diagnostic(
+            client, "frames processed"
+        )
         assert diagnostic(client, "frames dropped") > 0
         assert max(rss) - min(rss) < 150, rss  # no backlog of frames building up
 
@@ -331,14 +326,16 @@ def test_compressed_images_and_registered_depth_with_its_camera_info():
     with running_node(image_transport="compressed") as (node, client):
         client.collect(String, JSON)
         typed = client.collect(InteractionArray, OUT + "interactions")
-        metres = client.collect(Image, OUT + "depth")
+        metres = client.collect(Image, OUT + "depth/image")
         infos_out = client.collect(CameraInfo, OUT + "depth/camera_info")
         images = client.publisher(CompressedImage, "/image/compressed")
         depths = client.publisher(Image, "/depth")
         infos = client.publisher(CameraInfo, "/camera_info")
         clicks = client.publisher(Point, "/query_point")
         wait_ready(node, client, images)
-        infos.publish(CameraInfo(header=header(5), width=640, height=360, k=[450.0, 0.0, 320.0, 0.0, 450.0, 180.0, 0.0, 0.0, 1.0]))  # half size
+        infos.publish(
+            CameraInfo(header=header(5), width=640, height=360, k=[450.0, 0.0, 320.0, 0.0, 450.0, 180.0, 0.0, 0.0, 1.0])
+        )  # half size
         assert client.spin_until(lambda: diagnostic(client, "camera infos in") == 1, 30)
         depth_mm = np.full((720, 1280), 1500, np.uint16)
         depth_mm[:, 640:] = 2500
@@ -348,7 +345,9 @@ def test_compressed_images_and_registered_depth_with_its_camera_info():
         assert client.spin_until(lambda: diagnostic(client, "depth images in") == 1, 30)
         clicks.publish(Point(x=300.0, y=300.0))
         (doc,) = answered(client, 1)
-        assert doc["stamp"]["sec"] == 5 and doc["depth"]["metric"] is True and doc["depth"]["valid_pixels"] == 1280 * 720
+        assert (
+            doc["stamp"]["sec"] == 5 and doc["depth"]["metric"] is True and doc["depth"]["valid_pixels"] == 1280 * 720
+        )
         assert client.spin_until(lambda: bool(metres) and bool(infos_out) and bool(typed), 30), node.output()
         depth, info, answer = metres[0], infos_out[0], typed[0]
         assert answer.depth_metric and answer.depth_source == InteractionArray.DEPTH_SOURCE_DEPTH_IMAGE
@@ -365,7 +364,10 @@ def test_compressed_images_and_registered_depth_with_its_camera_info():
 def test_bad_checkpoint_ends_the_node_with_the_reason(tmp_path, tiny_checkpoint):
     truncated = tmp_path / "cut.pth"
     truncated.write_bytes(tiny_checkpoint.read_bytes()[:1000])
-    for checkpoint, reason in ((tmp_path / "missing.pth", "no such checkpoint file"), (truncated, "truncated or corrupt")):
+    for checkpoint, reason in (
+        (tmp_path / "missing.pth", "no such checkpoint file"),
+        (truncated, "truncated or corrupt"),
+    ):
         env = install_env() | {"ROS_DOMAIN_ID": str(new_domain_id())}
         node = NodeProcess(BASE | {"checkpoint": str(checkpoint)}, env=env)
         assert node.wait(60) == 1
@@ -434,7 +436,9 @@ def test_vit_b_end_to_end(vit_b_checkpoint):
         assert doc["stamp"]["sec"] == 7 and doc["model"]["precision"] in ("bf16", "fp32")
 
 
-def _call(client: Client, service, request: QueryInteractions.Request, timeout: float = 60.0) -> QueryInteractions.Response:
+def _call(
+    client: Client, service, request: QueryInteractions.Request, timeout: float = 60.0
+) -> QueryInteractions.Response:
     future = service.call_async(request)
     assert client.spin_until(future.done, timeout)
     return future.result()
@@ -446,8 +450,11 @@ def test_the_service_answers_a_request_and_refuses_bad_ones_and_keeps_serving():
         assert client.spin_until(query.service_is_ready, 60), node.output()
         stamp = header(42, 7)
         info = camera_info()
-        request = QueryInteractions.Request(image=array_to_image(PHOTO, "rgb8", stamp, Image), camera_info=info,
-                                            points=[Point(x=640.0, y=360.0), Point(x=100.0, y=600.0)])
+        request = QueryInteractions.Request(
+            image=array_to_image(PHOTO, "rgb8", stamp, Image),
+            camera_info=info,
+            points=[Point(x=640.0, y=360.0), Point(x=100.0, y=600.0)],
+        )
         good = _call(client, query, request)
         assert good.success and good.message == ""
         answer = good.interactions
@@ -457,8 +464,12 @@ def test_the_service_answers_a_request_and_refuses_bad_ones_and_keeps_serving():
         assert [i.index for i in answer.interactions] == [0, 1]
         assert [(i.point.x, i.point.y) for i in answer.interactions] == [(640.0, 360.0), (100.0, 600.0)]
         for it in answer.interactions:
-            for head, classes in (("movable", ["one_hand", "two_hands", "fixture"]), ("rigid", ["no", "yes"]),
-                                  ("articulation", ["freeform", "rotation", "translation"]), ("action", ["free", "pull", "push"])):
+            for head, classes in (
+                ("movable", ["one_hand", "two_hands", "fixture"]),
+                ("rigid", ["no", "yes"]),
+                ("articulation", ["freeform", "rotation", "translation"]),
+                ("action", ["free", "pull", "push"]),
+            ):
                 c = getattr(it, head)
                 assert list(c.classes) == classes and len(c.probabilities) == len(classes)
                 assert c.label == classes[int(np.argmax(c.probabilities))]
@@ -473,19 +484,39 @@ def test_the_service_answers_a_request_and_refuses_bad_ones_and_keeps_serving():
         depth_mm = np.full((720, 1280), 1500, np.uint16)
         depth_mm[:, 640:] = 2500
         depth = array_to_image(depth_mm, "16UC1", stamp, Image)
-        metric = _call(client, query, QueryInteractions.Request(image=request.image, depth=depth, points=[Point(x=640.0, y=360.0)]))
+        metric = _call(
+            client, query, QueryInteractions.Request(image=request.image, depth=depth, points=[Point(x=640.0, y=360.0)])
+        )
         assert metric.success and metric.interactions.camera_source == "default"
         assert metric.interactions.depth_metric, metric.interactions.depth_note
 
         bad_requests = [
             (QueryInteractions.Request(image=request.image), "points: no query points"),
-            (QueryInteractions.Request(image=request.image, points=[Point(x=5000.0, y=1.0)]), "outside the 1280x720 image"),
-            (QueryInteractions.Request(image=Image(header=stamp, height=4, width=4, encoding="yuv422", step=8, data=bytes(32)), points=[Point()]),
-             "image: unsupported image encoding 'yuv422'"),
-            (QueryInteractions.Request(image=request.image, depth=array_to_image(np.ones((10, 10), np.uint16), "16UC1", stamp, Image), points=[Point()]),
-             "depth: 10x10 is not the image's size 1280x720"),
-            (QueryInteractions.Request(image=request.image, camera_info=camera_info(width=512, height=512), points=[Point()]),
-             "camera info is for 512x512 images but the image is 1280x720"),
+            (
+                QueryInteractions.Request(image=request.image, points=[Point(x=5000.0, y=1.0)]),
+                "outside the 1280x720 image",
+            ),
+            (
+                QueryInteractions.Request(
+                    image=Image(header=stamp, height=4, width=4, encoding="yuv422", step=8, data=bytes(32)),
+                    points=[Point()],
+                ),
+                "image: unsupported image encoding 'yuv422'",
+            ),
+            (
+                QueryInteractions.Request(
+                    image=request.image,
+                    depth=array_to_image(np.ones((10, 10), np.uint16), "16UC1", stamp, Image),
+                    points=[Point()],
+                ),
+                "depth: 10x10 is not the image's size 1280x720",
+            ),
+            (
+                QueryInteractions.Request(
+                    image=request.image, camera_info=camera_info(width=512, height=512), points=[Point()]
+                ),
+                "camera info is for 512x512 images but the image is 1280x720",
+            ),
         ]
         for bad, reason in bad_requests:
             refused = _call(client, query, bad)
@@ -494,7 +525,13 @@ def test_the_service_answers_a_request_and_refuses_bad_ones_and_keeps_serving():
         again = _call(client, query, request)
         assert again.success and len(again.interactions.interactions) == 2
         assert node.running()
-        assert client.spin_until(lambda: diagnostic(client, "requests answered") == 3 and diagnostic(client, "requests refused") == len(bad_requests), 10)
+        assert client.spin_until(
+            lambda: (
+                diagnostic(client, "requests answered") == 3
+                and diagnostic(client, "requests refused") == len(bad_requests)
+            ),
+            10,
+        )
 
 
 def test_a_subscriber_to_interactions_alone_gets_typed_answers_and_no_image_is_made():
@@ -512,7 +549,9 @@ def test_a_subscriber_to_interactions_alone_gets_typed_answers_and_no_image_is_m
         assert client.spin_until(lambda: diagnostic(client, "queries answered") == 2, 10)
         values = diagnostics_values(client)
         assert values["outputs subscribed"] == "interactions" and values["published interactions"] == "2"
-        assert [k for k in values if k.startswith("published ")] == ["published interactions"], values  # nothing else was made
+        assert [k for k in values if k.startswith("published ")] == ["published interactions"], (
+            values
+        )  # nothing else was made
 
 
 def test_tracking_with_no_subscriber_encodes_no_frame():
@@ -526,10 +565,14 @@ def test_tracking_with_no_subscriber_encodes_no_frame():
         assert client.spin_until(lambda: diagnostic(client, "queries unheard") == 1, 30), node.output()
         for sec in range(2, 7):
             images.publish(array_to_image(PHOTO, "rgb8", header(sec), Image))
-        assert client.spin_until(lambda: diagnostic(client, "frames in") == 6 and diagnostic(client, "frames unheard") == 5, 30)
+        assert client.spin_until(
+            lambda: diagnostic(client, "frames in") == 6 and diagnostic(client, "frames unheard") == 5, 30
+        )
         assert diagnostic(client, "images encoded") == 0 and diagnostic(client, "frames processed") == 0
         assert diagnostics_values(client)["outputs subscribed"] == "none"
-        assert node.wait_for_output("nobody subscribes to any output of /interaction_node; the query is not answered", 10)
+        assert node.wait_for_output(
+            "nobody subscribes to any output of /interaction_node; the query is not answered", 10
+        )
 
         client.collect(String, JSON)  # a listener comes: the tracked set is answered on the next frame
         wait_ready(node, client, images)
@@ -550,15 +593,21 @@ def test_stamped_queries_for_images_that_never_come_do_not_wedge_the_node():
         for sec in range(1000, 1010):  # images that never arrive
             stamped.publish(PointStamped(header=header(sec), point=Point(x=10.0, y=10.0)))
         assert client.spin_until(lambda: diagnostic(client, "queries in") == 10, 30), node.output()
-        assert node.wait_for_output("too many queries waiting for their images; dropped the one for stamp 1006.000000000", 10), node.output()
+        assert node.wait_for_output(
+            "too many queries waiting for their images; dropped the one for stamp 1006.000000000", 10
+        ), node.output()
         assert diagnostic(client, "queries waiting for images") == 3
         images.publish(array_to_image(PHOTO, "rgb8", header(1), Image))
         seen_frames(client, 1)
         clicks.publish(Point(x=640.0, y=360.0))
         assert answered(client, 1)[0]["stamp"]["sec"] == 1
-        stamped.publish(PointStamped(header=header(1009), point=Point(x=20.0, y=20.0)))  # parked ones still find their image
+        stamped.publish(
+            PointStamped(header=header(1009), point=Point(x=20.0, y=20.0))
+        )  # parked ones still find their image
         images.publish(array_to_image(PHOTO, "rgb8", header(1009), Image))
-        assert client.spin_until(lambda: len(interactions_for(client)) == 3, 60), node.output()  # the one parked earlier and this one
+        assert client.spin_until(lambda: len(interactions_for(client)) == 3, 60), (
+            node.output()
+        )  # the one parked earlier and this one
         assert {d["stamp"]["sec"] for d in interactions_for(client)[1:]} == {1009}
 
 
@@ -576,7 +625,9 @@ def test_a_signal_ends_the_node_promptly_while_its_worker_waits(signum):
         assert client.spin_until(lambda: diagnostic(client, "camera infos in") == 1, 30)
         images.publish(array_to_image(np.ascontiguousarray(PHOTO[:512, :512]), "rgb8", header(2), Image))
         stamped.publish(PointStamped(header=header(2), point=Point(x=100.0, y=100.0)))
-        assert client.spin_until(lambda: diagnostics_values(client).get("inference running") == "yes", 30), node.output()
+        assert client.spin_until(lambda: diagnostics_values(client).get("inference running") == "yes", 30), (
+            node.output()
+        )
         started = time.monotonic()
         node.process.send_signal(signum)
         assert node.wait(30) == 0, node.output()
@@ -617,7 +668,9 @@ def test_a_namespaced_node_reads_its_params_file_and_names_its_diagnostics(tmp_p
     params_file = tmp_path / "params.yaml"
     params_file.write_text(yaml.safe_dump(config))
     domain = new_domain_id()
-    remaps = {name: f"/cam/{name}" for name in parameters.INPUT_TOPICS if name != "image/compressed"} | {"__ns": "/robot"}
+    remaps = {name: f"/cam/{name}" for name in parameters.INPUT_TOPICS if name != "image/compressed"} | {
+        "__ns": "/robot"
+    }
     node = NodeProcess({}, remaps, env=install_env() | {"ROS_DOMAIN_ID": str(domain)}, params_file=str(params_file))
     client = Client(domain)
     try:
@@ -634,7 +687,9 @@ def test_a_namespaced_node_reads_its_params_file_and_names_its_diagnostics(tmp_p
         assert client.spin_until(query.service_is_ready, 30)
         assert client.spin_until(lambda: "interactions" in {kv.value for kv in statuses[-1].status[0].values}, 30)
         images.publish(array_to_image(PHOTO, "rgb8", header(3), Image))
-        assert client.spin_until(lambda: int({kv.key: kv.value for kv in statuses[-1].status[0].values}["frames in"]) == 1, 30)
+        assert client.spin_until(
+            lambda: int({kv.key: kv.value for kv in statuses[-1].status[0].values}["frames in"]) == 1, 30
+        )
         clicks.publish(Point(x=640.0, y=360.0))
         assert client.spin_until(lambda: bool(typed), 60), node.output()
         assert typed[0].header.stamp.sec == 3 and typed[0].precision == "fp32"

@@ -96,7 +96,9 @@ def test_worker_serves_requests_first_and_hands_back_what_it_drops():
         release.wait(10)
         done.append(job.frame.stamp[0])
 
-    worker = InferenceWorker(process, lambda job, exc: None, max_queries=1, on_dropped=lambda job: dropped.append(job.frame.stamp[0]))
+    worker = InferenceWorker(
+        process, lambda job, exc: None, max_queries=1, on_dropped=lambda job: dropped.append(job.frame.stamp[0])
+    )
     worker.submit(Job(_frame(1), np.zeros((1, 2)), tracking=False, received=0.0))
     deadline = time.monotonic() + 10
     while not worker.busy and time.monotonic() < deadline:

@@ -11,8 +11,14 @@ from conftest import REPO
 
 CODE = ("threedoi_ros", "nodes", "msg_adapters", "bags", "launch")
 OWN = {"threedoi_ros", "nodes", "msg_adapters", "bags"}
-ROSDEP_KEYS = {"cv2": "python3-opencv", "yaml": "python3-yaml", "torch": "python3-torch", "numpy": "python3-numpy",
-               "matplotlib": "python3-matplotlib", "pycocotools": "python3-pycocotools"}
+ROSDEP_KEYS = {
+    "cv2": "python3-opencv",
+    "yaml": "python3-yaml",
+    "torch": "python3-torch",
+    "numpy": "python3-numpy",
+    "matplotlib": "python3-matplotlib",
+    "pycocotools": "python3-pycocotools",
+}
 PIP_ONLY = {"safetensors", "rosbags", "mcap"}  # no rosdep keys: requirements.txt (the comment in package.xml says so)
 
 

@@ -11,11 +11,11 @@ import cv2
 import numpy as np
 import pytest
 
-from threedoi_ros.heads import encode_axis
 from threedoi_ros.dataset import parse_entry, rasterize
 from threedoi_ros.evaluation.metrics import box_centers
 from threedoi_ros.evaluation.report import PUBLISHED, LatencySummary, contact_sheet, published_numbers, write_report
 from threedoi_ros.evaluation.scoring import INSTANCE_COLUMNS, ImagePrediction, InstancePrediction, Scorer
+from threedoi_ros.heads import encode_axis
 
 VERSIONS = {"threedoi_ros": "0.1.0", "checkpoint_sha256": "ab" * 32}
 COMMAND = ["threedoi", "bag", "eval", "bags/demo", "--out", "results dir"]
@@ -23,9 +23,15 @@ COMMAND = ["threedoi", "bag", "eval", "bags/demo", "--out", "results dir"]
 
 def _instance(x: float, kinematic: str = "rotation", rigid: str = "yes") -> dict:
     return {
-        "keypoint": [x + 0.1, 0.5], "movable": "one_hand", "rigid": rigid, "kinematic": kinematic, "pull_or_push": "pull",
-        "affordance": [x + 0.15, 0.5], "axis": [x, 0.2, x, 0.8] if kinematic == "rotation" else [-1, -1, -1, -1],
-        "bbox": [x, 0.2, x + 0.2, 0.8], "mask": [[x, 0.2], [x + 0.2, 0.2], [x + 0.2, 0.8], [x, 0.8]],
+        "keypoint": [x + 0.1, 0.5],
+        "movable": "one_hand",
+        "rigid": rigid,
+        "kinematic": kinematic,
+        "pull_or_push": "pull",
+        "affordance": [x + 0.15, 0.5],
+        "axis": [x, 0.2, x, 0.8] if kinematic == "rotation" else [-1, -1, -1, -1],
+        "bbox": [x, 0.2, x + 0.2, 0.8],
+        "mask": [[x, 0.2], [x + 0.2, 0.2], [x + 0.2, 0.8], [x, 0.8]],
     }
 
 
@@ -40,9 +46,23 @@ def _scored(names=("AR_a.jpg", "EK_b.jpg", "taskonomy_s_point_1_view_1_domain_rg
         for instance in ann.instances:
             truth = rasterize(instance)
             mask = np.roll(truth.mask, 40 * k, axis=1)
-            axis = encode_axis(truth.axis[None], box_centers(truth.box[None]))[0] if truth.axis is not None else np.array([0.0, 1.0, 0.0])
-            preds.append(InstancePrediction.from_outputs(mask, truth.box, axis, np.maximum(truth.affordance, 1e-6),
-                                                         movable="one_hand", rigid="yes", articulation="rotation", action="push"))
+            axis = (
+                encode_axis(truth.axis[None], box_centers(truth.box[None]))[0]
+                if truth.axis is not None
+                else np.array([0.0, 1.0, 0.0])
+            )
+            preds.append(
+                InstancePrediction.from_outputs(
+                    mask,
+                    truth.box,
+                    axis,
+                    np.maximum(truth.affordance, 1e-6),
+                    movable="one_hand",
+                    rigid="yes",
+                    articulation="rotation",
+                    action="push",
+                )
+            )
         depth_gt = np.full((64, 64), 2.0, np.float32) if name.startswith("taskonomy_") else None
         depth = np.linspace(0.1, 0.9, 768 * 1024, dtype=np.float32).reshape(768, 1024)
         scorer.add(ann, ImagePrediction(tuple(preds), depth), depth_gt, rgb)
@@ -52,8 +72,18 @@ def _scored(names=("AR_a.jpg", "EK_b.jpg", "taskonomy_s_point_1_view_1_domain_rg
 def _write(out: Path, scorer: Scorer, **kwargs):
     table = scorer.table(kwargs.pop("protocol", "correct"))
     gallery = kwargs.pop("gallery", scorer.gallery())
-    return write_report(out, table, scorer.instances, scorer.images, dataset="3doi_v1", split="test", command=COMMAND,
-                        versions=VERSIONS, gallery=gallery, **kwargs)
+    return write_report(
+        out,
+        table,
+        scorer.instances,
+        scorer.images,
+        dataset="3doi_v1",
+        split="test",
+        command=COMMAND,
+        versions=VERSIONS,
+        gallery=gallery,
+        **kwargs,
+    )
 
 
 def test_latency_summary_from_samples():
@@ -78,8 +108,20 @@ def test_a_complete_report_writes_every_file(tmp_path):
     out = tmp_path / "results"
     assert files.complete and files.files[-1] == out / "report.md"
     names = sorted(p.name for p in out.iterdir())
-    assert names == sorted(["report.md", "results.json", "per_instance.csv", "per_image.csv", "columns.png", "contact_sheet.png",
-                            "confusion_movable.png", "confusion_rigid.png", "confusion_articulation.png", "confusion_action.png"])
+    assert names == sorted(
+        [
+            "report.md",
+            "results.json",
+            "per_instance.csv",
+            "per_image.csv",
+            "columns.png",
+            "contact_sheet.png",
+            "confusion_movable.png",
+            "confusion_rigid.png",
+            "confusion_articulation.png",
+            "confusion_action.png",
+        ]
+    )
     for png in out.glob("*.png"):
         assert cv2.imread(str(png)) is not None, png.name
 
@@ -113,7 +155,11 @@ def test_per_instance_csv_holds_every_record(tmp_path):
     assert len(rows) == 6
     first = rows[0]
     assert (first["image"], first["source"], first["index"]) == ("AR_a.jpg", "AR", "0")
-    assert (first["articulation_gt"], first["articulation_pred"], first["action_pred"]) == ("rotation", "rotation", "push")
+    assert (first["articulation_gt"], first["articulation_pred"], first["action_pred"]) == (
+        "rotation",
+        "rotation",
+        "push",
+    )
     assert float(first["mask"]) == pytest.approx(1.0)
     # The authors' protocol scores the unlabelled rigidity as wrong; the correct one leaves it empty.
     second = rows[1]
@@ -124,11 +170,19 @@ def test_per_instance_csv_holds_every_record(tmp_path):
 
 def test_missed_frames_and_problems_mark_the_report_incomplete(tmp_path):
     scorer = _scored()
-    files = _write(tmp_path, scorer, latency=LatencySummary.from_samples([0.05], misses=2), problems=["ground truth JSON of frame 3 is corrupt"])
+    files = _write(
+        tmp_path,
+        scorer,
+        latency=LatencySummary.from_samples([0.05], misses=2),
+        problems=["ground truth JSON of frame 3 is corrupt"],
+    )
     assert not files.complete
     results = json.loads((tmp_path / "results.json").read_text())
     assert results["complete"] is False
-    assert results["problems"] == ["ground truth JSON of frame 3 is corrupt", "2 of 3 frames got no answer from the node"]
+    assert results["problems"] == [
+        "ground truth JSON of frame 3 is corrupt",
+        "2 of 3 frames got no answer from the node",
+    ]
     report = (tmp_path / "report.md").read_text()
     assert report.startswith("# 3DOI evaluation: 3doi_v1 / test (INCOMPLETE)")
     assert "> **INCOMPLETE REPORT" in report and "> - 2 of 3 frames got no answer from the node" in report
@@ -140,8 +194,17 @@ def test_an_interrupted_report_never_leaves_an_old_complete_one(tmp_path):
     scorer = _scored()
     broken = {"mask": [scorer.gallery()["mask"][0]], "box": ["not a gallery item"]}
     with pytest.raises(AttributeError):
-        write_report(tmp_path, scorer.table(), scorer.instances, scorer.images, dataset="3doi_v1", split="test",
-                     command=COMMAND, versions=VERSIONS, gallery=broken)
+        write_report(
+            tmp_path,
+            scorer.table(),
+            scorer.instances,
+            scorer.images,
+            dataset="3doi_v1",
+            split="test",
+            command=COMMAND,
+            versions=VERSIONS,
+            gallery=broken,
+        )
     assert json.loads((tmp_path / "results.json").read_text())["complete"] is False
     assert "INCOMPLETE" in (tmp_path / "report.md").read_text()
     assert not [p for p in tmp_path.iterdir() if ".part" in p.name]
@@ -159,7 +222,16 @@ def test_contact_sheet_has_a_row_per_column_and_the_worst_first(tmp_path):
 
 def test_a_dataset_without_published_numbers_says_so(tmp_path):
     scorer = _scored()
-    write_report(tmp_path, scorer.table(), scorer.instances, scorer.images, dataset="my_lab", split="val", command="x", versions={})
+    write_report(
+        tmp_path,
+        scorer.table(),
+        scorer.instances,
+        scorer.images,
+        dataset="my_lab",
+        split="val",
+        command="x",
+        versions={},
+    )
     report = (tmp_path / "report.md").read_text()
     assert "The paper publishes no numbers for a dataset named `my_lab`." in report
     assert "Not measured (scored without a replay)." in report

@@ -9,11 +9,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from threedoi_ros.heads import encode_axis
 from threedoi_ros.dataset import depth_to_model_frame, load_split, parse_entry, rasterize, write_demo_datasets
 from threedoi_ros.evaluation.metrics import box_centers
-from threedoi_ros.inference.postprocess import box_from_mask
-from threedoi_ros.heads import ACTION, ARTICULATION, MOVABLE, RIGID
 from threedoi_ros.evaluation.scoring import (
     COLUMNS,
     ImagePrediction,
@@ -23,11 +20,23 @@ from threedoi_ros.evaluation.scoring import (
     score_image,
     summarize,
 )
+from threedoi_ros.heads import ACTION, ARTICULATION, MOVABLE, RIGID, encode_axis
+from threedoi_ros.inference.postprocess import box_from_mask
 
 DATA = Path(__file__).resolve().parent / "data"
 
 
-def inst(movable="one_hand", rigid="yes", kinematic="rotation", action="pull", axis=True, box=True, mask=True, affordance=True, x=0.3):
+def inst(
+    movable="one_hand",
+    rigid="yes",
+    kinematic="rotation",
+    action="pull",
+    axis=True,
+    box=True,
+    mask=True,
+    affordance=True,
+    x=0.3,
+):
     """An instance dict in the authors' format around x (normalised), pieces switched off on request."""
     poly = [[x, 0.2], [x + 0.2, 0.2], [x + 0.2, 0.8], [x, 0.8]]
     return {
@@ -49,11 +58,22 @@ def prediction_from_truth(annotation, labels=None) -> ImagePrediction:
     for i, instance in enumerate(annotation.instances):
         truth = rasterize(instance)
         box = truth.box if truth.box is not None else box_from_mask(truth.mask)
-        axis = encode_axis(truth.axis[None], box_centers(box[None]))[0] if truth.axis is not None else np.array([1.0, 0.0, 0.0])
-        heads = {h: (instance.label(h) if instance.label(h) is not None else 0) for h in ("movable", "rigid", "articulation", "action")}
+        axis = (
+            encode_axis(truth.axis[None], box_centers(box[None]))[0]
+            if truth.axis is not None
+            else np.array([1.0, 0.0, 0.0])
+        )
+        heads = {
+            h: (instance.label(h) if instance.label(h) is not None else 0)
+            for h in ("movable", "rigid", "articulation", "action")
+        }
         heads.update((labels or {}).get(i, {}))
         # Sigmoid probabilities are never exactly 0 (a 0 where the bump is 0 would make KL NaN).
-        affordance = np.maximum(truth.affordance, 1e-9) if truth.affordance is not None else np.full((192, 256), 0.01, np.float32)
+        affordance = (
+            np.maximum(truth.affordance, 1e-9)
+            if truth.affordance is not None
+            else np.full((192, 256), 0.01, np.float32)
+        )
         out.append(InstancePrediction.from_outputs(truth.mask, box, axis, affordance, **heads))
     return ImagePrediction(tuple(out))
 
@@ -66,7 +86,12 @@ def annotation(name, *instances):
 
 
 def test_head_answers_may_be_indices_labels_or_logits():
-    assert head_index("movable", 2) == head_index("movable", "fixture") == head_index("movable", np.array([0.1, 0.2, 3.0])) == 2
+    assert (
+        head_index("movable", 2)
+        == head_index("movable", "fixture")
+        == head_index("movable", np.array([0.1, 0.2, 3.0]))
+        == 2
+    )
     assert head_index("action", np.int64(1)) == ACTION.index("pull")
     with pytest.raises(ValueError, match="rigid: unknown label 'maybe'"):
         head_index("rigid", "maybe")
@@ -77,10 +102,14 @@ def test_head_answers_may_be_indices_labels_or_logits():
 
 
 def test_predictions_are_checked():
-    good = dict(mask=np.zeros((768, 1024), bool), box=np.zeros(4), axis_params=np.zeros(3), affordance=np.zeros((192, 256)))
+    good = dict(
+        mask=np.zeros((768, 1024), bool), box=np.zeros(4), axis_params=np.zeros(3), affordance=np.zeros((192, 256))
+    )
     InstancePrediction.from_outputs(**good, movable=0, rigid=0, articulation=0, action=0)
     with pytest.raises(ValueError, match=r"prediction mask: expected shape \(768, 1024\)"):
-        InstancePrediction.from_outputs(**{**good, "mask": np.zeros((10, 10), bool)}, movable=0, rigid=0, articulation=0, action=0)
+        InstancePrediction.from_outputs(
+            **{**good, "mask": np.zeros((10, 10), bool)}, movable=0, rigid=0, articulation=0, action=0
+        )
     with pytest.raises(ValueError, match="prediction: expected the heads"):
         InstancePrediction.from_outputs(**good, movable=0, rigid=0, articulation=0)
     ann = annotation("AR_a.jpg", inst(), inst())
@@ -97,7 +126,11 @@ def test_a_prediction_equal_to_the_ground_truth_scores_full_marks():
     for r in records:
         for column in ("movable", "rigid", "articulation", "action"):
             assert r.value(column) == 1.0
-        assert r.box == pytest.approx(1.0) and r.mask == pytest.approx(1.0) and r.affordance == pytest.approx(1.0, abs=1e-4)
+        assert (
+            r.box == pytest.approx(1.0)
+            and r.mask == pytest.approx(1.0)
+            and r.affordance == pytest.approx(1.0, abs=1e-4)
+        )
         assert r.affordance_kl == pytest.approx(0.0, abs=1e-4)
     assert records[0].axis == pytest.approx(1.0, abs=1e-5) and records[1].axis is None
     assert image.depth is None and image.source == "AR"
@@ -115,8 +148,18 @@ def test_each_column_counts_only_instances_with_ground_truth():
     table = summarize(records, [])
     counts = {c: table.columns[c].count for c in COLUMNS}
     assert counts == {
-        "movable": 4, "box": 3, "mask": 2, "rigid": 2, "articulation": 2, "axis": 2, "action": 2,
-        "affordance": 3, "affordance_kl": 3, "depth_1.25": 0, "depth_1.25^2": 0, "depth_1.25^3": 0,
+        "movable": 4,
+        "box": 3,
+        "mask": 2,
+        "rigid": 2,
+        "articulation": 2,
+        "axis": 2,
+        "action": 2,
+        "affordance": 3,
+        "affordance_kl": 3,
+        "depth_1.25": 0,
+        "depth_1.25^2": 0,
+        "depth_1.25^3": 0,
     }
     assert table.columns["depth_1.25"].mean is None and table.instances == 4
 
@@ -144,7 +187,10 @@ def test_confusion_matrices_count_labelled_instances():
         inst(kinematic="n/a", axis=False, x=0.7),
     )
     rot, tr, free = (ARTICULATION.index(n) for n in ("rotation", "translation", "freeform"))
-    pred = prediction_from_truth(ann, labels={0: {"articulation": rot}, 1: {"articulation": tr}, 2: {"articulation": tr}, 3: {"articulation": free}})
+    pred = prediction_from_truth(
+        ann,
+        labels={0: {"articulation": rot}, 1: {"articulation": tr}, 2: {"articulation": tr}, 3: {"articulation": free}},
+    )
     records = score_image(ann, pred, "3doi_v1")[0]
     matrix = summarize(records, []).confusion["articulation"]
     assert matrix.classes == ARTICULATION
@@ -159,7 +205,12 @@ def test_confusion_matrices_count_labelled_instances():
 def test_per_source_breakdown_follows_name_prefixes_and_the_whirl_dataset():
     scorer = Scorer("3doi_v1")
     wrong = {0: {"movable": MOVABLE.index("fixture")}}
-    for name, labels in (("AR_e.jpg", None), ("EK_f.jpg", wrong), ("taskonomy_x_point_1_view_2_domain_rgb.png", None), ("misc.jpg", wrong)):
+    for name, labels in (
+        ("AR_e.jpg", None),
+        ("EK_f.jpg", wrong),
+        ("taskonomy_x_point_1_view_2_domain_rgb.png", None),
+        ("misc.jpg", wrong),
+    ):
         ann = annotation(name, inst(), inst(x=0.6))
         scorer.add(ann, prediction_from_truth(ann, labels))
     table = scorer.table()
@@ -199,10 +250,22 @@ def test_gallery_keeps_the_worst_instances_per_column():
         ann = annotation(f"AR_{k}.jpg", inst())
         pred = prediction_from_truth(ann).instances[0]
         moved = np.roll(pred.mask, int(shift * 1024), axis=1)
-        scorer.add(ann, ImagePrediction((InstancePrediction.from_outputs(moved, pred.box, pred.axis_params, pred.affordance, movable=0, rigid=1, articulation=1, action=1),)), rgb=rgb)
+        scorer.add(
+            ann,
+            ImagePrediction(
+                (
+                    InstancePrediction.from_outputs(
+                        moved, pred.box, pred.axis_params, pred.affordance, movable=0, rigid=1, articulation=1, action=1
+                    ),
+                )
+            ),
+            rgb=rgb,
+        )
     worst = scorer.gallery()["mask"]
     assert [item.record.image for item in worst] == ["AR_2.jpg", "AR_3.jpg"]
-    assert worst[0].value < worst[1].value and worst[0].rgb.shape == (192, 256, 3) and worst[0].gt_mask.shape == (192, 256)
+    assert (
+        worst[0].value < worst[1].value and worst[0].rgb.shape == (192, 256, 3) and worst[0].gt_mask.shape == (192, 256)
+    )
     assert worst[0].pred_affordance == pytest.approx(worst[0].gt_affordance, abs=1 / 192)
 
 
@@ -222,7 +285,12 @@ def tiny_scores(tmp_path_factory, tiny_predictor):
         results = tiny_predictor.predict([i.query_pixel(rgb.shape[:2]) for i in instances])
         assert [r.model_point for r in results] == [i.model_point for i in instances]
         depth = image.read_depth()
-        scorer.add(image.annotation, ImagePrediction.from_query_results(results, tiny_predictor.depth), None if depth is None else depth.metres, rgb)
+        scorer.add(
+            image.annotation,
+            ImagePrediction.from_query_results(results, tiny_predictor.depth),
+            None if depth is None else depth.metres,
+            rgb,
+        )
     return split, scorer
 
 
@@ -250,7 +318,9 @@ def test_tiny_predictor_on_the_shipped_dataset_end_to_end(tiny_scores):
     for column in ("box", "mask", "axis", "affordance", "depth_1.25"):
         assert 0.0 <= table.columns[column].mean <= 1.0
     assert table.columns["depth_1.25"].mean <= table.columns["depth_1.25^2"].mean <= table.columns["depth_1.25^3"].mean
-    assert sum(m.counts.sum() for m in table.confusion.values()) == sum(expected[h] for h in ("movable", "rigid", "articulation", "action"))
+    assert sum(m.counts.sum() for m in table.confusion.values()) == sum(
+        expected[h] for h in ("movable", "rigid", "articulation", "action")
+    )
     assert set(scorer.gallery()) >= {"movable", "box", "mask", "axis", "affordance"}
 
 
@@ -261,13 +331,22 @@ def test_scores_from_plain_arrays_equal_scores_from_query_results(tiny_scores, t
     tiny_predictor.set_image(rgb)
     results = tiny_predictor.predict([i.query_pixel(rgb.shape[:2]) for i in image.annotation.instances])
     # What a bag carries: masks, boxes, labels as strings, raw axis params, affordance maps.
-    plain = ImagePrediction(tuple(
-        InstancePrediction.from_outputs(
-            np.array(r.model_mask), r.box_normalized.tolist(), r.axis.params.tolist(), np.array(r.affordance),
-            movable=r.movable.label, rigid=r.rigid.label, articulation=r.articulation.label, action=r.action.label,
-        )
-        for r in results
-    ), tiny_predictor.depth.copy())
+    plain = ImagePrediction(
+        tuple(
+            InstancePrediction.from_outputs(
+                np.array(r.model_mask),
+                r.box_normalized.tolist(),
+                r.axis.params.tolist(),
+                np.array(r.affordance),
+                movable=r.movable.label,
+                rigid=r.rigid.label,
+                articulation=r.articulation.label,
+                action=r.action.label,
+            )
+            for r in results
+        ),
+        tiny_predictor.depth.copy(),
+    )
     records = score_image(image.annotation, plain, "3doi_v1")[0]
     direct = [r for r in scorer.instances if r.image == image.name]
     assert records == tuple(direct)

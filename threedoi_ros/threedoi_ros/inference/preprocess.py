@@ -12,6 +12,7 @@ import numpy as np
 import torch
 from torch.nn import functional as F
 
+from ..io.images import MAX_PIXELS
 from ..network.config import MODEL_HEIGHT, MODEL_WIDTH
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
@@ -23,7 +24,7 @@ class InputLimits:
     """What one call may ask, so that a single image or request can never make the model work for
     minutes or allocate without bound: each query costs a few maps at the image's resolution."""
 
-    max_pixels: int = 4096 * 4096  # larger than any robot camera's frame
+    max_pixels: int = MAX_PIXELS
     max_queries: int = 32
 
     def __post_init__(self) -> None:
