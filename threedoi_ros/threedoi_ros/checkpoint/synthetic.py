@@ -14,8 +14,31 @@ import torch
 from torch import nn
 
 from ..io.files import atomic_path
-from ..network.config import VIT_B, EncoderConfig
+from ..network.config import CONFIGS, VIT_B, EncoderConfig
 from ..network.model import ThreeDOINet
+
+SYNTHETIC_PREFIX = "synthetic:"
+
+
+def is_synthetic(spec: str) -> bool:
+    """Whether a checkpoint argument names synthetic weights (`synthetic:<config>[:seed]`)."""
+    return spec.startswith(SYNTHETIC_PREFIX)
+
+
+def synthetic_config(spec: str) -> tuple[EncoderConfig, int]:
+    """`synthetic:<vit_b|tiny>[:seed]` -> (configuration, seed), or ValueError."""
+    name, _, seed = spec[len(SYNTHETIC_PREFIX) :].partition(":") if is_synthetic(spec) else ("", "", "")
+    if name not in CONFIGS or (seed and not seed.isdigit()):
+        raise ValueError(f"checkpoint: {spec!r} is not synthetic:<{'|'.join(CONFIGS)}>[:seed]")
+    return CONFIGS[name], int(seed or 0)
+
+
+def synthetic_network(spec: str) -> ThreeDOINet:
+    """The float32 network with the synthetic weights `spec` names (`synthetic_config`)."""
+    config, seed = synthetic_config(spec)
+    net = ThreeDOINet(config)
+    net.load_state_dict(synthetic_state_dict(config, seed))
+    return net
 
 
 def synthetic_state_dict(config: EncoderConfig, seed: int) -> dict[str, torch.Tensor]:

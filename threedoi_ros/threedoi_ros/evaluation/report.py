@@ -8,8 +8,6 @@ interrupted run never leaves an old "complete" report vouching for new files.
 
 from __future__ import annotations
 
-import csv
-import io
 import json
 import os
 import shlex
@@ -22,7 +20,7 @@ import numpy as np
 from matplotlib.figure import Figure
 
 from ..heads import HEADS
-from ..io.files import atomic_path, write_text_atomic
+from ..io.files import csv_text, save_figure, write_text_atomic
 from ..io.images import write_image_file
 from .scoring import (
     COLUMNS,
@@ -222,14 +220,6 @@ def _markdown(
     return "\n".join(lines) + "\n"
 
 
-def _csv(header: Sequence[str], rows: Sequence[Sequence[object]]) -> str:
-    buf = io.StringIO()
-    writer = csv.writer(buf, lineterminator="\n")
-    writer.writerow(header)
-    writer.writerows(["" if v is None else v for v in row] for row in rows)
-    return buf.getvalue()
-
-
 def per_instance_csv(instances: Sequence[InstanceRecord], protocol: str) -> str:
     def name(head: str, index: int | None) -> str | None:
         return None if index is None else HEADS[head][index]
@@ -245,7 +235,7 @@ def per_instance_csv(instances: Sequence[InstanceRecord], protocol: str) -> str:
         + [r.value(c, protocol) for c in INSTANCE_COLUMNS]
         for r in instances
     ]
-    return _csv(header, rows)
+    return csv_text(header, rows)
 
 
 def per_image_csv(images: Sequence[ImageRecord]) -> str:
@@ -256,12 +246,7 @@ def per_image_csv(images: Sequence[ImageRecord]) -> str:
         + [r.value(c) for c in DEPTH_COLUMNS]
         for r in images
     ]
-    return _csv(header, rows)
-
-
-def _save_figure(fig: Figure, dest: Path) -> None:
-    with atomic_path(dest) as tmp:
-        fig.savefig(tmp, format="png", dpi=100)
+    return csv_text(header, rows)
 
 
 def confusion_figure(matrix: ConfusionMatrix) -> Figure:
@@ -411,10 +396,10 @@ def write_report(
     written: list[Path] = []
     for head, matrix in table.confusion.items():
         dest = out / f"confusion_{head}.png"
-        _save_figure(confusion_figure(matrix), dest)
+        save_figure(confusion_figure(matrix), dest)
         written.append(dest)
     dest = out / "columns.png"
-    _save_figure(columns_figure(table, instances, images, dataset), dest)
+    save_figure(columns_figure(table, instances, images, dataset), dest)
     written.append(dest)
     dest = out / "contact_sheet.png"
     if gallery and any(gallery.values()):

@@ -18,16 +18,15 @@ def _frame_operators(size: tuple[int, int], device: str) -> tuple[torch.Tensor, 
     Bilinear resampling is separable and linear, so "up to 1024x1024, keep the top 768 rows,
     resize to `size`" is rows @ map @ cols.T. The matrices are that chain applied to the identity,
     built in float64 once per size; the row matrix keeps only the low-res rows the frame reads
-    (its other columns are zero).
+    (its other columns are zero). Made outside inference mode, so that training can use them.
     """
-    eye = torch.eye(LOW_RES, dtype=torch.float64)[None, None]
-    rows = F.interpolate(eye, size=(MODEL_WIDTH, LOW_RES), mode="bilinear", align_corners=False)[..., :MODEL_HEIGHT, :]
-    rows = F.interpolate(rows, size=(size[0], LOW_RES), mode="bilinear", align_corners=False)[
-        0, 0, :, :LOW_RES_ROWS_USED
-    ]
-    cols = F.interpolate(eye, size=(LOW_RES, MODEL_WIDTH), mode="bilinear", align_corners=False)
-    cols = F.interpolate(cols, size=(LOW_RES, size[1]), mode="bilinear", align_corners=False)[0, 0].T
-    return rows.float().to(device), cols.float().to(device)
+    with torch.inference_mode(False):
+        eye = torch.eye(LOW_RES, dtype=torch.float64)[None, None]
+        rows = F.interpolate(eye, size=(MODEL_WIDTH, LOW_RES), mode="bilinear", align_corners=False)
+        rows = F.interpolate(rows[..., :MODEL_HEIGHT, :], size=(size[0], LOW_RES), mode="bilinear", align_corners=False)
+        cols = F.interpolate(eye, size=(LOW_RES, MODEL_WIDTH), mode="bilinear", align_corners=False)
+        cols = F.interpolate(cols, size=(LOW_RES, size[1]), mode="bilinear", align_corners=False)[0, 0].T
+        return rows[0, 0, :, :LOW_RES_ROWS_USED].float().to(device), cols.float().to(device)
 
 
 def low_res_to_model_frame(maps: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:

@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ..checkpoint import CheckpointError, load_network, synthetic_state_dict
+from ..checkpoint import CheckpointError, is_synthetic, load_network, synthetic_config, synthetic_network
 from ..heads import (
     ACTION,
     ARTICULATION,
@@ -29,9 +29,6 @@ from .postprocess import box_from_mask, low_res_to_model_frame, resize_maps
 from .preprocess import image_to_input, points_to_model, validate_image, validate_points
 from .results import AxisPrediction, QueryResult
 from .runtime import Runtime, configure
-
-SYNTHETIC_PREFIX = "synthetic:"
-
 
 @dataclass(frozen=True)
 class StageTimes:
@@ -87,15 +84,11 @@ class Predictor:
     def open(cls, spec: str, device: str = "cpu", precision: str = "auto", threads: int | None = None) -> Predictor:
         """A checkpoint path, or `synthetic:<vit_b|tiny>[:seed]` to ask for synthetic test weights
         by name (for tests and demos; the answers are meaningless). Nothing else falls back to them."""
-        if not spec.startswith(SYNTHETIC_PREFIX):
+        if not is_synthetic(spec):
             return cls.from_checkpoint(Path(spec).expanduser(), device=device, precision=precision, threads=threads)
-        name, _, seed = spec[len(SYNTHETIC_PREFIX) :].partition(":")
-        if name not in CONFIGS or (seed and not seed.isdigit()):
-            raise ValueError(f"checkpoint: {spec!r} is not synthetic:<{'|'.join(CONFIGS)}>[:seed]")
+        synthetic_config(spec)  # a bad name fails before the runtime is set up
         runtime = configure(device, precision, threads)
-        net = ThreeDOINet(CONFIGS[name])
-        net.load_state_dict(synthetic_state_dict(CONFIGS[name], int(seed or 0)))
-        return cls(net, runtime, checkpoint_sha256=None)
+        return cls(synthetic_network(spec), runtime, checkpoint_sha256=None)
 
     @property
     def device(self) -> torch.device:
@@ -133,12 +126,27 @@ class Predictor:
         """Encode an HxWx3 uint8 RGB image of any size and compute its depth."""
         rgb = validate_image(rgb)
         start = time.perf_counter()
-        context = self.net.encode(image_to_input(rgb, self.device), content_rows=MODEL_HEIGHT)
+        self._set_context(
+            self.net.encode(image_to_input(rgb, self.device), content_rows=MODEL_HEIGHT), (rgb.shape[0], rgb.shape[1])
+        )
+        self.timings = replace(self.timings, encode=time.perf_counter() - start)
+
+    @torch.inference_mode()
+    def set_embedding(self, embedding: torch.Tensor, image_size: tuple[int, int]) -> None:
+        """Take an image whose encoder output (1, 256, 64, 64) is already known (training caches it
+        with this predictor's encoder), of (height, width) pixels, and compute its depth: `predict`
+        then answers as after `set_image` on that image."""
+        config = self.net.encoder_config
+        expected = (1, config.out_chans, config.grid_size, config.grid_size)
+        if tuple(embedding.shape) != expected:
+            raise ValueError(f"embedding: expected shape {expected}, got {tuple(embedding.shape)}")
+        self._set_context(self.net.context(embedding.to(self.device, torch.float32)), image_size)
+
+    def _set_context(self, context: ImageContext, image_size: tuple[int, int]) -> None:
         depth = low_res_to_model_frame(self.net.decode_depth(context), (MODEL_HEIGHT, MODEL_WIDTH))
         self._context = context
         self._depth = depth[0].float().cpu().numpy()
-        self._image_size = (rgb.shape[0], rgb.shape[1])
-        self.timings = replace(self.timings, encode=time.perf_counter() - start)
+        self._image_size = (int(image_size[0]), int(image_size[1]))
 
     @torch.inference_mode()
     def predict(self, points: object) -> list[QueryResult]:

@@ -7,12 +7,14 @@ itself (its back-ends for each precision and CPU) lives in `network.attention`.
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+
 import torch
 from torch import nn
 
 from . import attention
 from .config import EncoderConfig
-from .layers import LayerNorm2d, MLPBlock, linear
+from .layers import LayerNorm2d, MLPBlock, linear, records_grad
 
 
 class ImageEncoderViT(nn.Module):
@@ -53,8 +55,12 @@ class ImageEncoderViT(nn.Module):
         global one never look across windows, so windows of zeros alone give every image the same
         tokens: those rows come from `_padding_rows`, and the patch embedding and those blocks run
         on the rows above (for ViT-B 56 of 64 token rows and 20 of 25 windows in blocks 0 and 1).
+        Under autograd (weights that require grad) every row is computed: a cached result holds no
+        graph to differentiate.
         """
         rows = self._rows_with_content(content_rows)
+        if records_grad(*self.parameters()):
+            rows = self.config.grid_size
         tokens = self.patch_embed(x[..., : rows * self.config.patch_size, :]) + self.pos_embed[:, :rows]
         for block in self.blocks[: self._first_global]:
             tokens = block(tokens)
@@ -213,12 +219,14 @@ def _pieces(size: int, window: int) -> list[tuple[slice, int]]:
     return pieces
 
 
-def _grid_pieces(x: torch.Tensor, window: int) -> list[tuple[torch.Tensor, tuple[int, int]]]:
+def _grid_pieces(x: torch.Tensor, window: int) -> Iterator[tuple[torch.Tensor, tuple[int, int]]]:
     """The (B, H, W, C) grid's windows in groups that it fills alike (the whole windows, those
     across its right edge, across its bottom edge, the corner): each group's tokens as a (B,
-    rows of windows, rows filled, cols of windows, cols filled, C) view, with (rows, cols) filled."""
+    rows of windows, rows filled, cols of windows, cols filled, C) view, with (rows, cols) filled.
+
+    Each view is made when it is asked for, after the caller has written the one before: autograd
+    tracks writes into a view only of views made after the base's last write."""
     batch, channels = x.shape[0], x.shape[-1]
-    groups = []
     for rows, row_len in _pieces(x.shape[1], window):
         for cols, col_len in _pieces(x.shape[2], window):
             shape = (
@@ -229,8 +237,7 @@ def _grid_pieces(x: torch.Tensor, window: int) -> list[tuple[torch.Tensor, tuple
                 col_len,
                 channels,
             )
-            groups.append((x[:, rows, cols].view(shape), (row_len, col_len)))
-    return groups
+            yield x[:, rows, cols].view(shape), (row_len, col_len)
 
 
 def window_partition(

@@ -49,6 +49,15 @@ def _onednn_bf16_linear() -> bool:
 _HAS_ONEDNN_LINEAR = _onednn_bf16_linear()
 
 
+def records_grad(*tensors: torch.Tensor | None) -> bool:
+    """Whether autograd records an op on `tensors`: grad mode is on and one of them requires grad.
+
+    The inference-only shortcuts (oneDNN's fused products, `out=` and in-place writes, caches that
+    hold no graph) are taken only where this is False, so that training differentiates the plain
+    formulation."""
+    return torch.is_grad_enabled() and any(t is not None and t.requires_grad for t in tensors)
+
+
 def linear(
     x: torch.Tensor,
     weight: torch.Tensor,
@@ -64,10 +73,12 @@ def linear(
     sum) in its epilogue, where torch's linear first copies the bias into every output row and
     makes another pass over the output for each of the activation and the sum. `fuse_float32`
     takes the same call in float32: for the decoders' small upscaling products it gives torch's
-    bits, faster; for the encoder's large products it is slower, hence a choice per call.
+    bits, faster; for the encoder's large products it is slower, hence a choice per call. oneDNN's
+    fused op has no autograd formula, so under autograd (`records_grad`) torch's ops run instead.
     """
     x = x.to(weight.dtype)
     fusable = x.dtype == torch.bfloat16 or (fuse_float32 and x.dtype == torch.float32)
+    fusable = fusable and not records_grad(x, weight, bias, residual)
     if x.device.type == "cpu" and fusable and _HAS_ONEDNN_LINEAR and (act is None or type(act) in _EPILOGUES):
         if residual is not None and act is None:
             return torch.ops.mkldnn._linear_pointwise.binary(x, residual.to(x.dtype), weight, bias, "add")

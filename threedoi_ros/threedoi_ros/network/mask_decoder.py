@@ -80,22 +80,29 @@ class MaskDecoder(nn.Module):
         The image side is shared by the N prompts (not copied N times). `rows` limits the upscaling
         to the top rows of the low-res map that are used (all 4h by default).
         """
-        dtype = self.iou_token.weight.dtype
         n = sparse_prompt.shape[0]
-        output_tokens = torch.cat([self.iou_token.weight, self.mask_tokens.weight], dim=0)
-        tokens = torch.cat([output_tokens.unsqueeze(0).expand(n, -1, -1), sparse_prompt.to(dtype)], dim=1)
         (h, w), c = image.grid, image.keys.shape[-1]
-
-        hs, keys = self.transformer(image, tokens, read=slice(1, 2))  # mask token 0: the single-mask output
-        mask_token_out = hs[:, 0, :]
-
+        mask_token_out, keys = self.mask_token(image, sparse_prompt)
         hyper = self.output_hypernetworks_mlps[0](
             mask_token_out.to(self.output_hypernetworks_mlps[0].layers[0].weight.dtype)
         )
         token_rows = h if rows is None else min(h, -(-rows // 4))  # each token row upscales to 4 rows
         logits = self.mask_logits(keys.reshape(n, h, w, c)[:, :token_rows], hyper).float()
-        properties = {name: getattr(self, name)(mask_token_out) for name in self.property_names}
-        return DecoderOutput(low_res_logits=logits, properties=properties)
+        return DecoderOutput(low_res_logits=logits, properties=self.properties(mask_token_out))
+
+    def mask_token(self, image: ImageTokens, sparse_prompt: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The transformer's output for N prompts (N, T, C): mask token 0's (the single-mask output,
+        which the mask and the property heads read) (N, C), and the image tokens (N, h*w, C)."""
+        dtype = self.iou_token.weight.dtype
+        n = sparse_prompt.shape[0]
+        output_tokens = torch.cat([self.iou_token.weight, self.mask_tokens.weight], dim=0)
+        tokens = torch.cat([output_tokens.unsqueeze(0).expand(n, -1, -1), sparse_prompt.to(dtype)], dim=1)
+        hs, keys = self.transformer(image, tokens, read=slice(1, 2))  # mask token 0
+        return hs[:, 0, :], keys
+
+    def properties(self, mask_token_out: torch.Tensor) -> dict[str, torch.Tensor]:
+        """Mask token 0's outputs (N, C) -> head name -> logits (N, k); empty without property heads."""
+        return {name: getattr(self, name)(mask_token_out) for name in self.property_names}
 
     def mask_logits(self, keys: torch.Tensor, hyper: torch.Tensor) -> torch.Tensor:
         """(N, h, w, C) image tokens and (N, C/8) hypernetwork vectors -> (N, 4h, 4w) logits:

@@ -71,8 +71,12 @@ class ThreeDOINet(nn.Module):
     def encode(self, image: torch.Tensor, content_rows: int | None = None) -> ImageContext:
         """(1, 3, 1024, 1024) normalised, padded image -> its embedding, grid positions and the
         query decoders' image side. `content_rows`: see `ImageEncoderViT.forward`."""
-        embedding, positions = self.image_encoder(image, content_rows), self.prompt_encoder.dense_pe()
-        dense = self.prompt_encoder.dense_embedding()
+        return self.context(self.image_encoder(image, content_rows))
+
+    def context(self, embedding: torch.Tensor) -> ImageContext:
+        """(1, 256, 64, 64) image embedding (the encoder's output, or a cached copy of it) -> what
+        every query on the image shares."""
+        positions, dense = self.prompt_encoder.dense_pe(), self.prompt_encoder.dense_embedding()
         return ImageContext(
             embedding=embedding,
             positions=positions,

@@ -155,7 +155,8 @@ class Attention(nn.Module):
         W_o^h v gives b_o; with the scale and b_q . k on the token side too, the L x C output is
         written once, by one product that also adds the residual. With `overwrite_residual` (the
         caller no longer needs it, and it has the output's shape) the product adds into it in place
-        instead of first copying it.
+        instead of first copying it, except under autograd, where an op of the graph may have saved
+        the residual for its backward.
         """
         n, length = tokens_k.shape[0], image_q.shape[1]
         k = self._heads(self.k_proj(tokens_k))  # (N, heads, T, d)
@@ -171,7 +172,7 @@ class Attention(nn.Module):
         v_out = (
             torch.einsum("nhtd,chd->nhtc", v, w_out).flatten(1, 2) + self.out_proj.bias / self.num_heads
         )  # (N, heads*T, C)
-        if overwrite_residual:
+        if overwrite_residual and not torch.is_grad_enabled():
             return residual.baddbmm_(attn.transpose(1, 2), v_out)
         return torch.baddbmm(residual, attn.transpose(1, 2), v_out)
 

@@ -6,6 +6,7 @@ from __future__ import annotations
 import torch
 from torch.nn import functional as F
 
+from ..layers import records_grad
 from .bias import position_code
 
 # The CPU fused kernel called directly, for the log-sum-exp it returns beside the output.
@@ -65,13 +66,16 @@ def _merge_softmaxes(parts: list[tuple[torch.Tensor, torch.Tensor]]) -> torch.Te
 
     Each part's share of the whole softmax is its exp(log-sum-exp), normalised in at least
     float32; the weighted sum runs in the parts' own dtype, one rounding per part. The result is
-    token-major like the kernel's own output, so that the heads' concatenation after it is a view.
+    token-major like the kernel's own output, so that the heads' concatenation after it is a view
+    (under autograd, where `out=` is not differentiable, a plain sum).
     """
     first = parts[0][0]
     batch, heads, length, dim = first.shape
     log_sums = torch.stack([log_sum for _, log_sum in parts])
     shares = torch.softmax(log_sums.to(torch.promote_types(log_sums.dtype, torch.float32)), dim=0)
     shares = shares.to(first.dtype).unsqueeze(-1)
+    if records_grad(first, log_sums):
+        return sum(out * share for (out, _), share in zip(parts, shares))
     merged = first.new_empty((batch, length, heads, dim)).transpose(1, 2)
     torch.mul(first, shares[0], out=merged)
     for (out, _), share in zip(parts[1:], shares[1:]):

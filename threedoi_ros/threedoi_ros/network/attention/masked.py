@@ -8,6 +8,7 @@ import functools
 import torch
 from torch.nn import functional as F
 
+from ..layers import records_grad
 from .bias import position_code
 
 # Query rows per fused-attention call: bounds the materialised mask to heads x 1024 x keys values
@@ -34,8 +35,9 @@ def masked_attention(
 
     q (B, heads, L, d) on the top-left rows x cols of the key grid; k, v (B, heads, h * w + spare,
     d), the keys after the grid's h * w (`spare_keys`) masked out; rel_h, rel_w as `rel_pos_terms`
-    gives them. Long sequences build the mask a chunk of grid rows at a time into one buffer. A
-    single call's token-major output is returned as it is.
+    gives them. Long sequences build the mask a chunk of grid rows at a time into one buffer (a
+    fresh one per chunk under autograd, where `out=` is not differentiable). A single call's
+    token-major output is returned as it is.
     """
     h, w = rel_h.shape[-1], rel_w.shape[-1]
     query_rows, query_cols = rel_h.shape[-3], rel_h.shape[-2]
@@ -45,7 +47,7 @@ def masked_attention(
         return F.scaled_dot_product_attention(q, k, v, attn_mask=_bias(rel_h, rel_w, code, spare))
     out = torch.empty_like(q)
     chunk = max(1, QUERY_CHUNK // query_cols)
-    buffer = _mask_buffer(rel_h, rel_w, chunk, spare) if code is None else None
+    buffer = _mask_buffer(rel_h, rel_w, chunk, spare) if code is None and not records_grad(rel_h, rel_w) else None
     for top in range(0, query_rows, chunk):
         rows = slice(top, min(top + chunk, query_rows))
         into = buffer[..., : rows.stop - rows.start, :, :] if buffer is not None else None
@@ -70,14 +72,20 @@ def _bias(
     """bias[i, j] = rel_h[i, row(j)] + rel_w[i, col(j)] as an (..., queries, h * w + spare) mask for
     an h x w grid of keys, -inf for the spare keys.
 
-    In float32 a broadcast sum (into `out` when given). In bf16/fp16 the same sum as a product with
-    the keys' `mask_code`, which gives identical bits (each entry adds exactly two terms, or -inf)
-    and runs on the matrix units instead of a slow low-precision broadcast.
+    In float32 a broadcast sum (into `out` when given; under autograd a new tensor, the same bits).
+    In bf16/fp16 the same sum as a product with the keys' `mask_code`, which gives identical bits
+    (each entry adds exactly two terms, or -inf) and runs on the matrix units instead of a slow
+    low-precision broadcast.
     """
     h, w = rel_h.shape[-1], rel_w.shape[-1]
     if code is not None:
         selector = rel_h.new_tensor(_SELECTOR).expand(*rel_h.shape[:-1], len(_SELECTOR))
         return torch.cat([rel_h, rel_w, selector], dim=-1).flatten(-3, -2) @ code.T
+    if records_grad(rel_h, rel_w):
+        bias = (rel_h[..., :, None] + rel_w[..., None, :]).flatten(-2)
+        if spare:
+            bias = torch.cat([bias, bias.new_full((*bias.shape[:-1], spare), float("-inf"))], dim=-1)
+        return bias.flatten(-3, -2)
     out = _mask_buffer(rel_h, rel_w, rel_h.shape[-3], spare) if out is None else out
     torch.add(rel_h[..., :, None], rel_w[..., None, :], out=out[..., : h * w].unflatten(-1, (h, w)))
     return out.flatten(-3, -2)
