@@ -16,14 +16,28 @@ import math
 import torch
 from torch.nn import functional as F
 
-HEADS = {"movable": "movable_embed", "rigid": "rigid_embed", "articulation": "kinematic_embed", "action": "action_embed"}
+HEADS = {
+    "movable": "movable_embed",
+    "rigid": "rigid_embed",
+    "articulation": "kinematic_embed",
+    "action": "action_embed",
+}
 WEIGHTS = {
-    "movable": 0.5, "rigid": 0.5, "articulation": 0.5, "action": 0.5, "mask_focal": 2.0, "mask_dice": 2.0,
-    "affordance": 400.0, "axis_angle": 2.0, "axis_offset": 10.0, "depth": 1.0,
+    "movable": 0.5,
+    "rigid": 0.5,
+    "articulation": 0.5,
+    "action": 0.5,
+    "mask_focal": 2.0,
+    "mask_dice": 2.0,
+    "affordance": 400.0,
+    "axis_angle": 2.0,
+    "axis_offset": 10.0,
+    "depth": 1.0,
 }
 
 
 # ---------------------------------------------------------------- SAM's modules, plainly
+
 
 def linear(x, sd, name):
     return F.linear(x, sd[f"{name}.weight"], sd[f"{name}.bias"])
@@ -64,7 +78,9 @@ def vit_attention(x, sd, name, heads):
     r_q = q.reshape(b * heads, h, w, d)
     rel_h = torch.einsum("bhwc,hkc->bhwk", r_q, rel_pos(h, h, sd[f"{name}.rel_pos_h"]))
     rel_w = torch.einsum("bhwc,wkc->bhwk", r_q, rel_pos(w, w, sd[f"{name}.rel_pos_w"]))
-    attn = (attn.view(b * heads, h, w, h, w) + rel_h[:, :, :, :, None] + rel_w[:, :, :, None, :]).view(b * heads, h * w, h * w)
+    attn = (attn.view(b * heads, h, w, h, w) + rel_h[:, :, :, :, None] + rel_w[:, :, :, None, :]).view(
+        b * heads, h * w, h * w
+    )
     out = (attn.softmax(dim=-1) @ v).view(b, heads, h, w, d).permute(0, 2, 3, 1, 4).reshape(b, h, w, -1)
     return linear(out, sd, f"{name}.proj")
 
@@ -77,7 +93,11 @@ def vit_block(x, sd, name, heads, window):
         ph, pw = -h % window, -w % window
         x = F.pad(x, (0, 0, 0, pw, 0, ph))
         hp, wp = h + ph, w + pw
-        x = x.view(b, hp // window, window, wp // window, window, c).permute(0, 1, 3, 2, 4, 5).reshape(-1, window, window, c)
+        x = (
+            x.view(b, hp // window, window, wp // window, window, c)
+            .permute(0, 1, 3, 2, 4, 5)
+            .reshape(-1, window, window, c)
+        )
         x = vit_attention(x, sd, f"{name}.attn", heads)
         x = x.view(b, hp // window, wp // window, window, window, -1).permute(0, 1, 3, 2, 4, 5).reshape(b, hp, wp, -1)
         x = x[:, :h, :w]
@@ -90,7 +110,9 @@ def vit_block(x, sd, name, heads, window):
 
 def image_encoder(image, sd, heads, global_blocks, window=14):
     """(B, 3, 1024, 1024) -> (B, 256, 64, 64)."""
-    x = F.conv2d(image, sd["image_encoder.patch_embed.proj.weight"], sd["image_encoder.patch_embed.proj.bias"], stride=16)
+    x = F.conv2d(
+        image, sd["image_encoder.patch_embed.proj.weight"], sd["image_encoder.patch_embed.proj.bias"], stride=16
+    )
     x = x.permute(0, 2, 3, 1) + sd["image_encoder.pos_embed"]
     depth = len({k.split(".")[2] for k in sd if k.startswith("image_encoder.blocks.")})
     for i in range(depth):
@@ -145,7 +167,9 @@ def two_way(image, pe, tokens, sd, name):
             queries = queries + attention(q, q, queries, sd, f"{n}.self_attn")
         queries = layer_norm(queries, sd, f"{n}.norm1", 1e-5)
         q, k = queries + tokens, keys + pe
-        queries = layer_norm(queries + attention(q, k, keys, sd, f"{n}.cross_attn_token_to_image"), sd, f"{n}.norm2", 1e-5)
+        queries = layer_norm(
+            queries + attention(q, k, keys, sd, f"{n}.cross_attn_token_to_image"), sd, f"{n}.norm2", 1e-5
+        )
         hidden = linear(F.relu(linear(queries, sd, f"{n}.mlp.lin1")), sd, f"{n}.mlp.lin2")
         queries = layer_norm(queries + hidden, sd, f"{n}.norm3", 1e-5)
         q, k = queries + tokens, keys + pe
@@ -169,8 +193,12 @@ def mask_decoder(embedding, dense, sparse, sd, name, heads=()):
     x = src.transpose(1, 2).reshape(n, 256, 64, 64)
     x = F.conv_transpose2d(x, sd[f"{name}.output_upscaling.0.weight"], sd[f"{name}.output_upscaling.0.bias"], stride=2)
     x = F.gelu(layer_norm_2d(x, sd, f"{name}.output_upscaling.1"))
-    x = F.gelu(F.conv_transpose2d(x, sd[f"{name}.output_upscaling.3.weight"], sd[f"{name}.output_upscaling.3.bias"], stride=2))
-    hyper = torch.stack([mlp(mask_tokens_out[:, i], sd, f"{name}.output_hypernetworks_mlps.{i}") for i in range(4)], dim=1)
+    x = F.gelu(
+        F.conv_transpose2d(x, sd[f"{name}.output_upscaling.3.weight"], sd[f"{name}.output_upscaling.3.bias"], stride=2)
+    )
+    hyper = torch.stack(
+        [mlp(mask_tokens_out[:, i], sd, f"{name}.output_hypernetworks_mlps.{i}") for i in range(4)], dim=1
+    )
     masks = (hyper @ x.flatten(2)).view(n, 4, 256, 256)
     return masks[:, 0], {h: mlp(mask_tokens_out[:, 0], sd, f"{name}.{h}") for h in heads}
 
@@ -206,6 +234,7 @@ def forward(sd, batch, heads, global_blocks):
 
 
 # ---------------------------------------------------------------- the authors' losses
+
 
 def sigmoid_focal_loss(inputs, targets, num, alpha, gamma=2.0):
     """DETR's segmentation.sigmoid_focal_loss: (M, P) flattened maps, mean over pixels, sum / num."""
@@ -322,6 +351,8 @@ def losses(out, batch):
     else:
         terms["axis_angle"] = terms["axis_offset"] = torch.zeros(())
     depth = batch["depth"][:, 0, 0] > 0
-    terms["depth"] = midas_loss(out["depth"][depth].clamp(0, 1), batch["depth"][depth]) if depth.any() else torch.zeros(())
+    terms["depth"] = (
+        midas_loss(out["depth"][depth].clamp(0, 1), batch["depth"][depth]) if depth.any() else torch.zeros(())
+    )
     terms["total"] = sum(WEIGHTS[k] * v for k, v in terms.items())
     return terms

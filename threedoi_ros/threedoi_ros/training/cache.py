@@ -28,7 +28,9 @@ from .forward import pad_image
 from .sample import QUERY_SLOTS, TrainingSet
 
 # What the cached embedding is a function of besides the file and the weights (bump on any change).
-PREPROCESSING = "image_to_input (bilinear to 768x1024, ImageNet normalisation, zeros to 1024x1024); fp32 encoder, content_rows=768"
+PREPROCESSING = (
+    "image_to_input (bilinear to 768x1024, ImageNet normalisation, zeros to 1024x1024); fp32 encoder, content_rows=768"
+)
 TOKENS = "mask decoder transformer, mask token 0, fp32"
 HEAD_PREFIXES = tuple(f"mask_decoder.{name}." for name in PROPERTY_HEADS)  # the heads mode trains these
 
@@ -113,7 +115,9 @@ def cache_embeddings(
 def _mask_tokens(net: ThreeDOINet, embedding: torch.Tensor, points: torch.Tensor, device: torch.device) -> torch.Tensor:
     """(QUERY_SLOTS, 256): mask token 0's output for each of the N points (N, 2), then zeros."""
     context = net.context(embedding.to(device))
-    tokens, _ = net.mask_decoder.mask_token(context.mask_image, net.prompt_encoder.embed_points(points.to(device).float()))
+    tokens, _ = net.mask_decoder.mask_token(
+        context.mask_image, net.prompt_encoder.embed_points(points.to(device).float())
+    )
     out = torch.zeros((QUERY_SLOTS, tokens.shape[1]))
     out[: len(points)] = tokens.cpu()
     return out
@@ -154,7 +158,9 @@ class EmbeddingSet(torch.utils.data.Dataset):
         """(1, 256, 64, 64) fp32."""
         embedding = self.cache.get(self.keys[index])
         if embedding is None:
-            raise RuntimeError(f"{self.images.images[index].name}: its embedding is not in the cache {self.cache.folder}")
+            raise RuntimeError(
+                f"{self.images.images[index].name}: its embedding is not in the cache {self.cache.folder}"
+            )
         return embedding
 
     def __getitem__(self, index: int) -> dict[str, torch.Tensor]:

@@ -79,7 +79,9 @@ class TrainConfig:
         if self.precision != "fp32" and self.device != "cuda":
             raise ValueError(f"precision {self.precision}: autocast training runs on CUDA only; the CPU trains in fp32")
         if self.clip == "scaled" and self.precision != "fp16":
-            raise ValueError("clip scaled: the authors' rule clips fp16 loss-scaled gradients; it needs --precision fp16")
+            raise ValueError(
+                "clip scaled: the authors' rule clips fp16 loss-scaled gradients; it needs --precision fp16"
+            )
 
     def to_dict(self) -> dict:
         return asdict(self)

@@ -57,9 +57,7 @@ def embeddings(net: ThreeDOINet, batch: Mapping[str, torch.Tensor]) -> torch.Ten
     return net.image_encoder(pad_image(batch["image"]))
 
 
-def decode_image(
-    net: ThreeDOINet, embedding: torch.Tensor, keypoints: torch.Tensor, with_depth: bool
-) -> ImageOutputs:
+def decode_image(net: ThreeDOINet, embedding: torch.Tensor, keypoints: torch.Tensor, with_depth: bool) -> ImageOutputs:
     """One image's embedding (1, 256, 64, 64) and its real slots' keypoints (N, 2) int64 (x, y)
     model-frame pixels -> its outputs: the predictor's computation with autograd."""
     context = net.context(embedding)

@@ -72,7 +72,9 @@ TERMS = tuple(f.name for f in fields(LossWeights))
 HEAD_TERMS = ("movable", "rigid", "articulation", "action", "axis_angle", "axis_offset")  # the heads mode's
 
 
-def sigmoid_focal(logits: torch.Tensor, targets: torch.Tensor, alpha: float, gamma: float = FOCAL_GAMMA) -> torch.Tensor:
+def sigmoid_focal(
+    logits: torch.Tensor, targets: torch.Tensor, alpha: float, gamma: float = FOCAL_GAMMA
+) -> torch.Tensor:
     """(M, ...) logits and targets in [0, 1] (soft targets allowed) -> (M,) the focal loss
     alpha_t (1 - p_t)^gamma BCE averaged over each map's pixels (the DETR/RetinaNet formula the
     authors use: p_t = p t + (1 - p)(1 - t), alpha_t = alpha t + (1 - alpha)(1 - t))."""
@@ -191,9 +193,7 @@ def _mean_over(sums: list[torch.Tensor], count: int, like: torch.Tensor) -> torc
     return torch.stack(sums).sum() / count if count else like.new_zeros(())
 
 
-def image_losses(
-    outputs: list[ImageOutputs], batch: Mapping[str, torch.Tensor]
-) -> dict[str, torch.Tensor]:
+def image_losses(outputs: list[ImageOutputs], batch: Mapping[str, torch.Tensor]) -> dict[str, torch.Tensor]:
     """The unweighted terms of a batch from its outputs (`forward.forward`) and targets."""
     valid = batch["valid"]
     heads = {name: torch.cat([out.heads[name] for out in outputs]) for name in outputs[0].heads}

@@ -39,11 +39,14 @@ def check_trainable(annotation: ImageAnnotation) -> None:
     target is centred on (docs/training.md, quirks Q7 and Q16)."""
     if len(annotation.instances) > QUERY_SLOTS:
         raise DatasetError(
-            annotation.name, f"{len(annotation.instances)} instances; the model is trained with {QUERY_SLOTS} query slots"
+            annotation.name,
+            f"{len(annotation.instances)} instances; the model is trained with {QUERY_SLOTS} query slots",
         )
     for index, instance in enumerate(annotation.instances):
         if instance.axis is not None and instance.box is None:
-            raise DatasetError(annotation.name, "axis annotated without a bbox (the axis target is centred on it)", index)
+            raise DatasetError(
+                annotation.name, "axis annotated without a bbox (the axis target is centred on it)", index
+            )
 
 
 def _padded(rows: Sequence[Sequence[float]] | Sequence[float], fill: float, dtype: torch.dtype) -> torch.Tensor:
