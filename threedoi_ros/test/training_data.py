@@ -97,17 +97,21 @@ def room_depth(size: tuple[int, int] = SIZE) -> DepthGroundTruth:
     return DepthGroundTruth(metres.astype(np.float32), 1.0)
 
 
-def write_tiny_dataset(root: Path, seed: int = 0) -> Path:
-    """Write the splits of ENTRIES under `root`; returns `root`."""
+# The smallest run: one image, one query in each split (the command's end-to-end tests).
+ONE_DOOR = {"train": [("AR_door_0.jpg", [door()])], "val": [("AR_door_1.jpg", [door(keypoint=[0.42, 0.55])])]}
+
+
+def write_tiny_dataset(root: Path, seed: int = 0, entries: dict = ENTRIES) -> Path:
+    """Write the splits of `entries` (split -> [(image name, instances)]) under `root`; returns `root`."""
     rng = np.random.default_rng(seed)
-    for split, entries in ENTRIES.items():
+    for split, images in entries.items():
         items = [
             SplitImage(
                 {"img_name": name, "instances": instances},
                 rng.integers(0, 256, size=(*SIZE, 3), dtype=np.uint8),
                 room_depth() if name.startswith("taskonomy_") else None,
             )
-            for name, instances in entries
+            for name, instances in images
         ]
         write_split(root, DATASET, split, items)
     return root

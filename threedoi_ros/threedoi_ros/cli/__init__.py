@@ -8,10 +8,10 @@ import argparse
 import sys
 from importlib.metadata import entry_points
 
-from . import animate, bench, fetch_weights, make_test_checkpoint, predict
+from . import animate, bench, fetch_weights, make_test_checkpoint, predict, train
 from .common import CommandError
 
-COMMANDS = (predict, make_test_checkpoint, fetch_weights, bench, animate)
+COMMANDS = (predict, make_test_checkpoint, fetch_weights, bench, animate, train)
 ENTRY_POINT_GROUP = "threedoi_ros.commands"
 
 

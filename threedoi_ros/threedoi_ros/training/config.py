@@ -26,7 +26,7 @@ LOWER_IS_BETTER = ("affordance_kl",)
 
 @dataclass(frozen=True)
 class TrainConfig:
-    """What a run trains on, how, and from what. `init` is a checkpoint path, SAM's checkpoint, or
+    """What a run trains on, how, and from what. `init` is a 3DOI checkpoint path (loaded strictly) or
     `synthetic:<config>[:seed]`. Batches: `batch_size` images per loss group (the authors' 2 per
     GPU), `groups` groups per process per step; a step of P processes trains on
     P x groups x batch_size images, each group's loss normalised over its own images (quirk Q8)."""
