@@ -39,11 +39,12 @@ def rows(out: Path, kind: str = "train") -> list[dict]:
 @pytest.mark.parametrize("mode", ["full", "decoders", "heads"])
 def test_each_mode_lowers_the_loss_and_writes_loadable_checkpoints(root, tmp_path, mode):
     out = tmp_path / "run"
-    assert train(root, out, mode, "--epochs", "3", "--val-every", "10") == 0
+    epochs = 2 if mode == "full" else 3  # the full mode's steps are the slow ones
+    assert train(root, out, mode, "--epochs", str(epochs), "--val-every", "10") == 0
     losses = [float(r["loss_total"]) for r in rows(out)]
-    assert len(losses) == 3 and losses[-1] < losses[0]  # one image: the same batch every step
+    assert len(losses) == epochs and losses[-1] < losses[0]  # one image: the same batch every step
     validations = rows(out, "val")
-    assert [int(r["epoch"]) for r in validations] == [0, 2] and validations[0]["val_mask"] != ""
+    assert [int(r["epoch"]) for r in validations] == [0, epochs - 1] and validations[0]["val_mask"] != ""
     start = synthetic_network(INIT).state_dict()
     for name in ("last.pth", "best.pth"):
         state = torch.load(out / name, map_location="cpu", weights_only=True)

@@ -3,7 +3,8 @@ of `batch_size` images (quirk Q8), the clipping rule the config names (quirk Q1)
 the paper's metrics, and checkpoints the predictor loads unchanged.
 
 Everything a run writes lands in its folder, atomically: last.pth (resumable), best.pth (the
-weights of the best validation on `select`), config.yaml, metrics.csv and curves.png. The data
+weights of the best validation on `select`), config.yaml, metrics.csv (each epoch) and
+curves.png (when the run ends or is interrupted). The data
 order of epoch e is a permutation seeded by (seed, e), so a resumed run continues exactly where the
 interrupted one stopped: on the CPU it reaches the same weights bit for bit.
 """
@@ -256,6 +257,8 @@ class Trainer:
             self.save("last.pth")
             self._write_metrics()
             raise
+        finally:
+            save_figure(curves_figure(self.state.rows, self.config.select), self.out / "curves.png")
         return TrainResult(self.out, self.state.step, self.state.metrics, self.state.best)
 
     def _steps(self) -> list[list[list[int]]]:
@@ -369,7 +372,6 @@ class Trainer:
         rows = [[row.get(name) for name in METRIC_FIELDS] for row in self.state.rows]
         with atomic_path(self.out / "metrics.csv") as tmp:
             tmp.write_text(csv_text(METRIC_FIELDS, rows), encoding="utf-8")
-        save_figure(curves_figure(self.state.rows, self.config.select), self.out / "curves.png")
 
     def _report(self, row: dict, steps: int, seconds_per_step: float) -> None:
         if not self.progress:
@@ -398,7 +400,7 @@ def curves_figure(rows: Sequence[dict], select: str) -> Figure:
     val = [r for r in rows if r["kind"] == "val" and r.get(column) not in (None, "")]
     metric.plot([int(r["step"]) for r in val], [float(r[column]) for r in val], marker="o")
     metric.set(xlabel="step", ylabel=f"validation {select}")
-    fig.tight_layout()
+    fig.subplots_adjust(left=0.09, right=0.98, bottom=0.15, top=0.95, wspace=0.3)
     return fig
 
 
