@@ -1,4 +1,4 @@
-"""A tiny training set in the authors' layout (DATASET.md), for the training tests.
+"""A tiny training set in the authors' layout (docs/dataset.md), for the training tests.
 
 Two train images and one val image, small random photos: a Taskonomy view with metric depth whose
 top-left pixel is valid, an Internet frame without depth. Between them every selection rule of the
@@ -11,6 +11,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+from test_dataset import FIXTURE, door
 
 from threedoi_ros.dataset import DepthGroundTruth, SplitImage, write_split
 
@@ -18,34 +19,6 @@ DATASET = "3doi_v1"
 DEPTH_IMAGE = "taskonomy_scene_point_1_view_2_domain_rgb.png"
 SIZE = (48, 64)  # (height, width) of the photos; the sample resizes them to 768 x 1024
 
-
-def door(**changes) -> dict:
-    raw = {
-        "keypoint": [0.4, 0.5],
-        "movable": "one_hand",
-        "rigid": "yes",
-        "kinematic": "rotation",
-        "pull_or_push": "pull",
-        "affordance": [0.45, 0.5],
-        "axis": [0.3, 0.2, 0.31, 0.8],
-        "bbox": [0.3, 0.2, 0.5, 0.8],
-        "mask": [[0.3, 0.2], [0.5, 0.2], [0.5, 0.8], [0.3, 0.8]],
-    }
-    raw.update(changes)
-    return raw
-
-
-FIXTURE = {
-    "keypoint": [0.1, 0.9],
-    "movable": "fixture",
-    "rigid": "n/a",
-    "kinematic": "n/a",
-    "pull_or_push": "n/a",
-    "affordance": [-1, -1],
-    "axis": [-1, -1, -1, -1],
-    "bbox": [-1, -1, -1, -1],
-    "mask": [],
-}
 
 DRAWER = door(
     keypoint=[0.7, 0.3],

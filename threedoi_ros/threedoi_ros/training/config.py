@@ -4,7 +4,7 @@
 from __future__ import annotations
 
 import os
-from dataclasses import asdict, dataclass, fields, replace
+from dataclasses import asdict, dataclass, fields
 
 import yaml
 
@@ -54,7 +54,6 @@ class TrainConfig:
     val_every: int = 5
     select: str = "mask"
     seed: int = 3
-    workers: int = 0
     skip_bad: bool = False
 
     def __post_init__(self) -> None:
@@ -74,9 +73,9 @@ class TrainConfig:
         for name in ("lr", "clip_norm", "lr_gamma"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name}: expected a positive number, got {getattr(self, name)}")
-        if self.weight_decay < 0 or self.workers < 0:
-            raise ValueError("weight_decay and workers must not be negative")
-        if self.precision != "fp32" and self.device != "cuda":
+        if self.weight_decay < 0:
+            raise ValueError(f"weight_decay: expected a number >= 0, got {self.weight_decay}")
+        if self.precision != "fp32" and not self.device.startswith("cuda"):
             raise ValueError(f"precision {self.precision}: autocast training runs on CUDA only; the CPU trains in fp32")
         if self.clip == "scaled" and self.precision != "fp16":
             raise ValueError(
@@ -101,9 +100,6 @@ class TrainConfig:
             for f in fields(self)
             if f.name not in ignore and getattr(self, f.name) != getattr(other, f.name)
         ]
-
-    def with_epochs(self, epochs: int) -> TrainConfig:
-        return replace(self, epochs=epochs)
 
 
 def write_config(path: str | os.PathLike, config: TrainConfig) -> None:

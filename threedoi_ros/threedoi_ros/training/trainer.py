@@ -25,12 +25,14 @@ import torch
 from matplotlib.figure import Figure
 
 from ..checkpoint import is_synthetic, load_network, synthetic_network
+from ..dataset.layout import annotation_path
 from ..evaluation.scoring import COLUMNS
 from ..io.files import atomic_path, csv_text, save_figure
 from ..network.model import ThreeDOINet
 from .cache import HEAD_PREFIXES, EmbeddingSet, TensorCache, TokenSet, cache_embeddings, cache_tokens
 from .config import FIXED_LOSS_SCALE, LOWER_IS_BETTER, TrainConfig, write_config
-from .losses import TERMS, LossWeights, loss_terms
+from .losses import HEAD_TERMS, TERMS, LossWeights, loss_terms
+from .processes import Processes
 from .sample import TrainingSet, collate
 from .validation import Validator
 
@@ -88,7 +90,10 @@ def order(count: int, seed: int, epoch: int) -> list[int]:
 
 
 def clip_gradients(
-    params: Sequence[torch.Tensor], optimizer: torch.optim.Optimizer, scaler: torch.amp.GradScaler | None, config
+    params: Sequence[torch.Tensor],
+    optimizer: torch.optim.Optimizer,
+    scaler: torch.amp.GradScaler | None,
+    config: TrainConfig,
 ) -> None:
     """Clip before the optimiser step by the config's rule (quirk Q1): "unscaled" the true norm at
     clip_norm; "scaled" the loss-scaled norm at clip_norm (the authors' order, fp16 only);
@@ -156,15 +161,16 @@ def read_checkpoint(path: Path) -> dict:
 
 class Trainer:
     """One run of `config` into `out` (created if needed). `resume` continues from out/last.pth,
-    which must have been written with the same settings (the number of epochs, the device and the
-    workers may change)."""
+    which must have been written with the same settings (the number of epochs and the device may
+    change)."""
 
     def __init__(
         self, config: TrainConfig, out: str | os.PathLike, resume: bool = False, progress: bool = False
     ) -> None:
         self.out = Path(out)
-        self.progress = progress
-        self.device = torch.device(config.device)
+        self.processes = Processes.from_environment(config.device)
+        self.progress = progress and self.processes.main
+        self.device = self.processes.device(config.device)
         previous = self._resumed(config) if resume else None
         self.config = config
         self.out.mkdir(parents=True, exist_ok=True)
@@ -189,7 +195,7 @@ class Trainer:
             self._restore(previous)
         self.data, val_embedding = self._inputs()
         self.validator = None
-        if self.val_set is not None:
+        if self.val_set is not None and self.processes.main:
             self.validator = Validator(self.net, self.val_set, self.device, val_embedding)
 
     def _resumed(self, config: TrainConfig) -> dict:
@@ -198,7 +204,7 @@ class Trainer:
             raise ValueError(f"--resume: {path} not found")
         state = read_checkpoint(path)
         saved = TrainConfig.from_dict(state["config"])
-        differences = config.differences(saved, ignore=("epochs", "device", "workers"))
+        differences = config.differences(saved, ignore=("epochs", "device"))
         if differences:
             raise ValueError(f"--resume: {path} was trained with other settings ({'; '.join(differences)})")
         return state
@@ -222,14 +228,11 @@ class Trainer:
         config = self.config
         if config.val_split is None:
             return None
-        try:
-            return TrainingSet(
-                config.root, config.dataset, config.val_split, skip_bad=config.skip_bad, depth_root=config.depth_root
-            )
-        except ValueError as exc:
-            if "not found" in str(exc) and "annotations" in str(exc):
-                return None  # no such split: the run selects by training loss
-            raise
+        if not annotation_path(config.root, config.dataset, config.val_split).is_file():
+            return None  # no such split: the run selects by training loss
+        return TrainingSet(
+            config.root, config.dataset, config.val_split, skip_bad=config.skip_bad, depth_root=config.depth_root
+        )
 
     def _inputs(self) -> tuple[torch.utils.data.Dataset, Callable[[int], torch.Tensor] | None]:
         """The mode's training samples, and the validation images' cached embeddings (or None)."""
@@ -249,7 +252,8 @@ class Trainer:
     # ------------------------------------------------------------ the loop
 
     def run(self) -> TrainResult:
-        write_config(self.out / "config.yaml", self.config)
+        if self.processes.main:
+            write_config(self.out / "config.yaml", self.config)
         try:
             while self.state.epoch < self.config.epochs:
                 self._epoch()
@@ -258,14 +262,16 @@ class Trainer:
             self._write_metrics()
             raise
         finally:
-            save_figure(curves_figure(self.state.rows, self.config.select), self.out / "curves.png")
+            if self.processes.main:
+                save_figure(curves_figure(self.state.rows, self.config.select), self.out / "curves.png")
         return TrainResult(self.out, self.state.step, self.state.metrics, self.state.best)
 
     def _steps(self) -> list[list[list[int]]]:
-        """This epoch's optimizer steps, each a list of loss groups of image indices (no drop_last)."""
+        """This epoch's optimizer steps, each a list of loss groups of image indices (no drop_last),
+        `groups` per process."""
         config = self.config
         images = order(len(self.data), config.seed, self.state.epoch)
-        per_step = config.batch_size * config.groups
+        per_step = config.batch_size * config.groups * self.processes.world
         steps = [images[i : i + per_step] for i in range(0, len(images), per_step)]
         return [[s[i : i + config.batch_size] for i in range(0, len(s), config.batch_size)] for s in steps]
 
@@ -288,6 +294,9 @@ class Trainer:
         self.state.epoch, self.state.position = epoch + 1, 0
         self.save("last.pth")
         self._write_metrics()
+        self.processes.barrier()
+        if not self.processes.main:
+            return
         if self.validator is not None:
             if epoch % self.config.val_every == 0 or self.state.epoch == self.config.epochs:
                 self._select(epoch, self.validate(epoch), self.config.select)
@@ -305,18 +314,22 @@ class Trainer:
         self._write_metrics()
 
     def train_step(self, groups: list[list[int]]) -> dict:
-        """One optimizer step over loss groups of images; returns its metrics.csv row (the terms
-        averaged over the groups, as DDP averages the processes' losses)."""
+        """One optimizer step over loss groups of images (this process computes its `share`);
+        returns its metrics.csv row: the terms averaged over the groups, as DDP averages the
+        processes' losses."""
         self.optimizer.zero_grad(set_to_none=True)
-        sums = {name: 0.0 for name in (*TERMS, "total")}
-        for group in groups:
+        names = TERMS if self.config.mode != "heads" else HEAD_TERMS  # the others do not depend on the heads
+        sums = dict.fromkeys((*names, "total"), 0.0)
+        for group in self.processes.share(groups):
             batch = {k: v.to(self.device) for k, v in collate([self.data[i] for i in group]).items()}
             with self._autocast():
                 terms = loss_terms(self.net, batch, self.weights)
             loss = terms["total"] / len(groups)
             (self.scaler.scale(loss) if self.scaler is not None else loss).backward()
-            for name, value in terms.items():
-                sums[name] += float(value.detach()) / len(groups)
+            for name in sums:
+                sums[name] += float(terms[name].detach()) / len(groups)
+        self.processes.sum_gradients(self.params)
+        sums = dict(zip(sums, self.processes.sum_values(list(sums.values()), self.device)))
         clip_gradients(self.params, self.optimizer, self.scaler, self.config)
         if self.scaler is not None:
             self.scaler.step(self.optimizer)
@@ -330,8 +343,6 @@ class Trainer:
             "images": sum(len(g) for g in groups),
             "lr": self.optimizer.param_groups[0]["lr"],
         }
-        if self.config.mode == "heads":  # the other terms do not depend on the heads
-            sums = {k: v for k, v in sums.items() if k in terms}
         return {**row, **{f"loss_{name}": value for name, value in sums.items()}}
 
     def _autocast(self):
@@ -348,9 +359,11 @@ class Trainer:
 
     # ------------------------------------------------------------ files
 
-    def save(self, name: str) -> Path:
-        """Write out/`name` atomically: the weights ("model", the released key set) and everything
-        needed to resume from this point."""
+    def save(self, name: str) -> Path | None:
+        """Write out/`name` atomically (the main process; None elsewhere): the weights ("model",
+        the released key set) and everything needed to resume from this point."""
+        if not self.processes.main:
+            return None
         state = {
             "model": {k: v.detach().cpu() for k, v in self.net.state_dict().items()},
             "optimizer": self.optimizer.state_dict(),
@@ -369,6 +382,8 @@ class Trainer:
         return dest
 
     def _write_metrics(self) -> None:
+        if not self.processes.main:
+            return
         rows = [[row.get(name) for name in METRIC_FIELDS] for row in self.state.rows]
         with atomic_path(self.out / "metrics.csv") as tmp:
             tmp.write_text(csv_text(METRIC_FIELDS, rows), encoding="utf-8")
