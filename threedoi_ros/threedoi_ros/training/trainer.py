@@ -51,7 +51,7 @@ CHECKPOINT_KEYS = (
 # metrics.csv: one "train" row per optimizer step (its loss terms), one "val" row per validation.
 LOSS_FIELDS = tuple(f"loss_{name}" for name in ("total", *TERMS))
 VAL_FIELDS = tuple(f"val_{name}" for name in COLUMNS)
-METRIC_FIELDS = ("kind", "epoch", "step", "images", "lr", *LOSS_FIELDS, *VAL_FIELDS)
+METRIC_FIELDS = ("kind", "epoch", "step", "images", "lr", "seconds", *LOSS_FIELDS, *VAL_FIELDS)
 AUTOCAST = {"fp16": torch.float16, "bf16": torch.bfloat16}
 
 
@@ -316,7 +316,8 @@ class Trainer:
     def train_step(self, groups: list[list[int]]) -> dict:
         """One optimizer step over loss groups of images (this process computes its `share`);
         returns its metrics.csv row: the terms averaged over the groups, as DDP averages the
-        processes' losses."""
+        processes' losses, and the step's wall time."""
+        start = time.perf_counter()
         self.optimizer.zero_grad(set_to_none=True)
         names = TERMS if self.config.mode != "heads" else HEAD_TERMS  # the others do not depend on the heads
         sums = dict.fromkeys((*names, "total"), 0.0)
@@ -342,6 +343,7 @@ class Trainer:
             "step": self.state.step + 1,
             "images": sum(len(g) for g in groups),
             "lr": self.optimizer.param_groups[0]["lr"],
+            "seconds": time.perf_counter() - start,
         }
         return {**row, **{f"loss_{name}": value for name, value in sums.items()}}
 
