@@ -70,6 +70,7 @@ def ours_and_theirs(batch):
     )
 
 
+@pytest.mark.slow  # the reference runs every padded slot too
 def test_every_term_and_the_total_equal_the_authors(ours_and_theirs):
     terms, _, theirs, _ = ours_and_theirs
     assert set(terms) == {*TERMS, "total"}
@@ -79,6 +80,7 @@ def test_every_term_and_the_total_equal_the_authors(ours_and_theirs):
         assert float(terms[name]) == pytest.approx(float(theirs[name]), rel=1e-4), name
 
 
+@pytest.mark.slow
 def test_the_gradients_of_the_total_equal_the_authors(ours_and_theirs):
     _, ours, _, theirs = ours_and_theirs
     scale = math.sqrt(sum(float(g.square().sum()) for g in theirs.values()))

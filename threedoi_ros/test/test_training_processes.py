@@ -7,6 +7,7 @@ import os
 import subprocess
 import sys
 
+import pytest
 import torch
 
 from threedoi_ros.checkpoint import synthetic_network
@@ -16,6 +17,7 @@ from conftest import REPO
 from training_data import DATASET, write_tiny_dataset
 
 
+@pytest.mark.slow  # starts two Python processes
 def test_two_processes_reach_the_weights_of_one_process_with_two_groups(tmp_path):
     root = write_tiny_dataset(tmp_path / "data")  # two training images: one each per step
     common = ["--dataset", DATASET, "--init", "synthetic:tiny", "--mode", "heads", "--val-split", "none"]
