@@ -65,19 +65,24 @@ def _check_out(out: Path, resume: bool) -> None:
 def run(args: argparse.Namespace) -> int:
     import sys
 
+    from ..checkpoint import is_synthetic
     from ..training.config import TrainConfig
     from ..training.trainer import Trainer
 
     if not Path(args.root).is_dir():
         raise CommandError(f"{args.root}: no such dataset root folder")
+
+    def absolute(path: str | None) -> str | None:  # a resumed run compares them with its own
+        return None if path is None else str(Path(path).expanduser().resolve())
+
     config = TrainConfig(
-        root=str(args.root),
+        root=absolute(args.root),
         dataset=args.dataset,
-        init=args.init,
+        init=args.init if is_synthetic(args.init) else absolute(args.init),
         mode=args.mode,
         split=args.split,
         val_split=None if args.val_split == "none" else args.val_split,
-        depth_root=args.depth_root,
+        depth_root=absolute(args.depth_root),
         epochs=args.epochs,
         batch_size=args.batch_size,
         groups=args.groups,
