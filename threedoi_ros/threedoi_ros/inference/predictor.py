@@ -30,6 +30,7 @@ from .preprocess import image_to_input, points_to_model, validate_image, validat
 from .results import AxisPrediction, QueryResult
 from .runtime import Runtime, configure
 
+
 @dataclass(frozen=True)
 class StageTimes:
     """Wall seconds of the last `set_image` (encode: encoder + depth) and `predict` (decode: the

@@ -238,16 +238,15 @@ class Trainer:
         """The mode's training samples, and the validation images' cached embeddings (or None)."""
         if self.config.mode == "full":
             return self.train_set, None
-        cache = TensorCache(self.out / "cache")
-        frozen = self.net
-        keys = cache_embeddings(frozen, self.train_set, cache, self.device, range(len(self.train_set)))
+        cache, net = TensorCache(self.out / "cache"), self.net
+        keys = cache_embeddings(net, self.train_set, cache, self.device, range(len(self.train_set)))
         val_embedding = None
         if self.val_set is not None:
-            val_keys = cache_embeddings(frozen, self.val_set, cache, self.device, range(len(self.val_set)))
+            val_keys = cache_embeddings(net, self.val_set, cache, self.device, range(len(self.val_set)))
             val_embedding = EmbeddingSet(self.val_set, cache, val_keys).embedding
         if self.config.mode == "decoders":
             return EmbeddingSet(self.train_set, cache, keys), val_embedding
-        return TokenSet(self.train_set, cache_tokens(frozen, self.train_set, cache, keys, self.device)), val_embedding
+        return TokenSet(self.train_set, cache_tokens(net, self.train_set, cache, keys, self.device)), val_embedding
 
     # ------------------------------------------------------------ the loop
 
