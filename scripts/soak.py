@@ -254,7 +254,7 @@ def main() -> int:
     parser.add_argument("--click-every", type=float, default=2.0)
     parser.add_argument("--report", type=float, default=60.0, help="seconds per row of the table")
     parser.add_argument("--rss-bound", type=float, default=64.0, help="MiB the node may grow after the first row")
-    parser.add_argument("--domain", type=int, default=59, help="ROS_DOMAIN_ID of the soak")
+    parser.add_argument("--domain", type=int, default=120, help="ROS_DOMAIN_ID of the soak (outside the tests' 1..101)")
     return run(parser.parse_args())
 
 

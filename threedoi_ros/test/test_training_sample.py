@@ -9,6 +9,7 @@ import pytest
 import torch
 
 from threedoi_ros.dataset import DatasetError
+from threedoi_ros.dataset.layout import annotation_path
 from threedoi_ros.training import TrainingSet, collate
 
 from training_data import DATASET, DEPTH_IMAGE, ENTRIES, FIXTURE, door, write_tiny_dataset
@@ -82,9 +83,10 @@ def test_depth_is_metres_where_valid_and_minus_one_elsewhere(train_set):
 
 
 def test_more_than_15_instances_or_an_axis_without_a_box_are_refused_naming_the_image(tmp_path):
-    entries = {"train": [("AR_crowded.jpg", [door()] * 16), *ENTRIES["train"]]}
-    write_tiny_dataset(tmp_path, entries={"train": entries["train"]})
-    with pytest.raises(DatasetError, match="AR_crowded.jpg.*16 instances"):
+    write_tiny_dataset(tmp_path, entries={"train": ENTRIES["train"]})
+    path = annotation_path(tmp_path, DATASET, "train")  # the crowded entry added by hand: write_split refuses it
+    torch.save([{"img_name": "AR_crowded.jpg", "instances": [door()] * 16}, *torch.load(path, weights_only=True)], path)
+    with pytest.raises(DatasetError, match="AR_crowded.jpg.*instances: 16, more than the model's 15 query slots"):
         TrainingSet(tmp_path, DATASET, "train")
     assert len(TrainingSet(tmp_path, DATASET, "train", skip_bad=True)) == 2
     boxless = tmp_path / "boxless"

@@ -15,14 +15,14 @@ from collections.abc import Mapping, Sequence
 import numpy as np
 import torch
 
-from ..dataset.annotation import DatasetError, ImageAnnotation, Instance
+from ..dataset.annotation import MAX_INSTANCES, DatasetError, ImageAnnotation, Instance
 from ..dataset.groundtruth import affordance_map, depth_to_model_frame, polygon_mask
 from ..dataset.layout import INVALID_DEPTH, DatasetImage, load_split
 from ..heads import HEADS
 from ..inference.preprocess import image_to_input
 from ..network.config import AFFORDANCE_HEIGHT, AFFORDANCE_WIDTH, MODEL_HEIGHT, MODEL_WIDTH
 
-QUERY_SLOTS = 15  # query slots per image (the authors' num_queries)
+QUERY_SLOTS = MAX_INSTANCES  # query slots per image (the authors' num_queries): no entry has more
 IGNORE = -100  # class label of a padded slot or an unannotated head (cross-entropy's ignore_index)
 MISSING = -1.0  # coordinates of a missing affordance, axis or box; depth and fov where unknown
 PADDED_AFFORDANCE = -100.0  # the affordance map of a padded slot (the authors' value; never read)
@@ -34,14 +34,9 @@ DEPTH_KEYS = ("depth", "fov")
 
 
 def check_trainable(annotation: ImageAnnotation) -> None:
-    """Refuse (DatasetError naming the image) what the authors' loader would mistrain silently:
-    more instances than query slots (their collation breaks) and an axis without the box its
-    target is centred on (docs/training.md, quirks Q7 and Q16)."""
-    if len(annotation.instances) > QUERY_SLOTS:
-        raise DatasetError(
-            annotation.name,
-            f"{len(annotation.instances)} instances; the model is trained with {QUERY_SLOTS} query slots",
-        )
+    """Refuse (DatasetError naming the image) what the authors' loader would mistrain silently: an
+    axis without the box its target is centred on (docs/training.md, quirk Q16). More instances
+    than query slots (Q7, their collation breaks) the dataset loader already refuses."""
     for index, instance in enumerate(annotation.instances):
         if instance.axis is not None and instance.box is None:
             raise DatasetError(
