@@ -10,51 +10,48 @@ from setuptools.errors import CCompilerError, CompileError, ExecError, LinkError
 PACKAGE = "threedoi_ros"
 
 
-def attention_kernel() -> dict:
-    """The AMX attention kernel (threedoi_ros/network/attention/csrc) as a torch C++ extension, on x86_64
-    Linux where torch is importable at build time; elsewhere the package is pure Python and the
-    encoder uses torch's own fused attention (`threedoi_ros.network.attention.amx` says which)."""
+def attention_kernels() -> dict:
+    """The package's attention kernels (threedoi_ros/network/attention/csrc) as torch C++ extensions,
+    on x86_64 Linux where torch is importable at build time: one on AMX tiles, one on AVX-512-BF16
+    dot products. Elsewhere, or where one fails to compile, the encoder uses torch's own fused
+    attention (`threedoi_ros.network.attention.cpu_kernels` says which runs and why)."""
     if platform.system() != "Linux" or platform.machine() != "x86_64":
         return {}
     try:
         from torch.utils.cpp_extension import BuildExtension, CppExtension
     except ImportError:
-        print("setup.py: torch is not importable, so the AMX attention kernel is not built")
+        print("setup.py: torch is not importable, so the attention kernels are not built")
         return {}
-    # The whole file is AVX-512; the package loads it only where the CPU has AVX-512 and AMX.
+    # Both files are AVX-512 throughout; the package loads each only where the CPU has what it uses.
     flags = ["-O3", "-fopenmp", "-Wno-unknown-pragmas", "-DCPU_CAPABILITY_AVX512", "-DCPU_CAPABILITY=AVX512"]
-    flags += [
-        "-mavx512f",
-        "-mavx512bw",
-        "-mavx512vl",
-        "-mavx512dq",
-        "-mavx512bf16",
-        "-mfma",
-        "-mamx-tile",
-        "-mamx-bf16",
-    ]
+    flags += ["-mavx512f", "-mavx512bw", "-mavx512vl", "-mavx512dq", "-mavx512bf16", "-mfma"]
 
-    class OptionalKernel(BuildExtension.with_options(use_ninja=False)):
-        """A compiler that cannot build the kernel (too old for AMX intrinsics, say) leaves the
-        package pure Python rather than failing the install; `threedoi bench` and the node's
-        log then say which attention runs."""
+    class OptionalKernels(BuildExtension.with_options(use_ninja=False)):
+        """A kernel that cannot be built (a compiler too old for AMX intrinsics, say) is left out
+        rather than failing the install; `threedoi bench` and the node's log then say which
+        attention runs."""
 
-        def run(self):
+        def build_extension(self, ext):
             try:
-                super().run()
+                super().build_extension(ext)
             except (CCompilerError, CompileError, ExecError, LinkError, CalledProcessError, OSError) as error:
-                print(
-                    f"setup.py: the AMX attention kernel was not built ({error}); "
-                    "the encoder will use torch's fused attention"
-                )
+                print(f"setup.py: {ext.name} was not built ({error}); the encoder will use another attention")
 
-    kernel = CppExtension(
-        f"{PACKAGE}.network.attention.csrc._biased_attention",
-        [f"{PACKAGE}/network/attention/csrc/biased_attention.cpp"],
-        extra_compile_args=flags,
-        extra_link_args=["-fopenmp"],
-    )
-    return {"ext_modules": [kernel], "cmdclass": {"build_ext": OptionalKernel}}
+    csrc = f"{PACKAGE}/network/attention/csrc"
+    kernels = [
+        CppExtension(
+            f"{PACKAGE}.network.attention.csrc.{name}",
+            [f"{csrc}/{source}"],
+            depends=[f"{csrc}/biased_attention.h"],
+            extra_compile_args=flags + extra,
+            extra_link_args=["-fopenmp"],
+        )
+        for name, source, extra in (
+            ("_biased_attention", "biased_attention.cpp", ["-mamx-tile", "-mamx-bf16"]),
+            ("_biased_attention_avx512", "biased_attention_avx512.cpp", []),
+        )
+    ]
+    return {"ext_modules": kernels, "cmdclass": {"build_ext": OptionalKernels}}
 
 
 setup(
@@ -73,7 +70,7 @@ setup(
     ],
     install_requires=["setuptools"],
     zip_safe=False,
-    **attention_kernel(),
+    **attention_kernels(),
     maintainer="threedoi_ros developers",
     maintainer_email="threedoi-ros@example.com",
     description="3DOI (Qian & Fouhey, ICCV 2023) for ROS 2: what can a robot do at this pixel?",

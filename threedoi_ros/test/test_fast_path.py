@@ -13,7 +13,8 @@ import torch
 from threedoi_ros import Predictor
 from threedoi_ros.inference.benchmark import compare, encoder_flops, time_shares
 from threedoi_ros.network.transformer import Attention, reduced_precision_products
-from threedoi_ros.inference.runtime import configure, cpu_has_amx_bf16, keep_freed_memory, physical_cores, resolve_precision
+from threedoi_ros.inference.capability import probe_cpu
+from threedoi_ros.inference.runtime import configure, keep_freed_memory, physical_cores
 
 
 THREEDOI = str(Path(sys.executable).parent / "threedoi")
@@ -66,13 +67,6 @@ def test_exact_path_is_unchanged_by_the_fast_one(tiny_checkpoint, tiny_predictor
     after = tiny_predictor.predict_image(photo, [[500.0, 500.0]])[0]
     np.testing.assert_array_equal(before.mask_logits, after.mask_logits)
     assert tiny_predictor.precision == "fp32" and "exact path" in tiny_predictor.describe()
-
-
-def test_auto_precision_follows_the_hardware():
-    assert resolve_precision("auto", torch.device("cpu")) == ("bf16" if cpu_has_amx_bf16() else "fp32")
-    assert resolve_precision("fp32", torch.device("cpu")) == "fp32"
-    with pytest.raises(ValueError, match="precision"):
-        resolve_precision("int8", torch.device("cpu"))
 
 
 def test_threads_default_to_physical_cores():
@@ -136,9 +130,9 @@ def _cross_attention() -> tuple[Attention, torch.Tensor, torch.Tensor]:
 
 
 def test_cross_attention_in_reduced_precision_rounds_only_inside_its_call():
-    """The products of a flagged attention read rounded inputs (on this AMX machine: bf16), so
-    its output moves by about bf16's resolution and no more; the process-wide switch is back to
-    what it was afterwards, also when the call fails."""
+    """The products of a flagged attention read rounded inputs (bf16 on AMX; on AVX512-BF16 oneDNN
+    was measured to keep them float32), so its output moves by about bf16's resolution and no more;
+    the process-wide switch is back to what it was afterwards, also when the call fails."""
     attn, tokens, image = _cross_attention()
     exact = attn.tokens_to_image(tokens, image, image)
     exact_update = attn.image_to_tokens(image, tokens, tokens, residual=image)
@@ -150,7 +144,7 @@ def test_cross_attention_in_reduced_precision_rounds_only_inside_its_call():
     assert rounded.dtype == rounded_update.dtype == torch.float32
     error = float((rounded - exact).abs().max() / exact.abs().max())
     assert error < 2e-2 and float((rounded_update - exact_update).abs().max() / exact_update.abs().max()) < 2e-2
-    if cpu_has_amx_bf16():
+    if probe_cpu(measure=False).bf16_unit == "AMX":
         assert error > 1e-5  # float32 products agree to ~1e-7: these really read bf16
     with pytest.raises(RuntimeError):
         attn.tokens_to_image(tokens, image[:, :, :100], image)

@@ -208,7 +208,8 @@ def bf16_gemm_rate(
 # Where a stage's time goes, by the profiler's name for each kernel (self time, calling thread).
 ATTENTION_KERNELS = frozenset(
     {
-        "threedoi::biased_attention",  # the package's AMX kernel (network/attention/amx.py)
+        "threedoi::biased_attention",  # the package's kernels (network/attention/cpu_kernels.py)
+        "threedoi_avx512::biased_attention",
         "aten::_scaled_dot_product_flash_attention_for_cpu",
         "aten::_scaled_dot_product_flash_attention",
         "aten::_scaled_dot_product_efficient_attention",

@@ -107,8 +107,11 @@ class Predictor:
         return self.runtime.precision
 
     def describe(self) -> str:
-        """What runs, for logs: device, precision, exact or fast path, threads."""
-        return self.runtime.describe()
+        """What runs, for logs: device, precision, exact or fast path and why, threads, and the
+        image encoder's attention back-ends."""
+        text = f"{self.runtime.describe()}, attention: {self.net.image_encoder.attention_backends()}"
+        note = self.runtime.kernel_note()
+        return f"{text} ({note})" if note else text
 
     @property
     def image_size(self) -> tuple[int, int]:

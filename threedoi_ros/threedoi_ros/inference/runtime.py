@@ -9,7 +9,8 @@ from dataclasses import dataclass
 
 import torch
 
-from ..network.attention import amx
+from ..network.attention import cpu_kernels
+from .capability import probe_cpu
 
 DEVICES = ("cpu", "cuda", "auto")
 PRECISIONS = ("auto", "fp32", "bf16", "fp16")
@@ -30,31 +31,24 @@ def resolve_device(device: str) -> torch.device:
     return torch.device(device)
 
 
-def cpu_has_amx_bf16() -> bool:
-    """True where bf16 matrix products run on AMX tiles (Sapphire Rapids and later)."""
-    probe = getattr(torch.cpu, "_is_amx_tile_supported", None)
-    if probe is not None:
-        return bool(probe())
-    try:
-        with open("/proc/cpuinfo", encoding="utf-8") as f:
-            return "amx_bf16" in f.read()
-    except OSError:
-        return False
+def resolve_precision(precision: str, device: torch.device) -> tuple[str, str]:
+    """(the arithmetic to run, why): `auto` picks the fast path where it is the faster one.
 
-
-def resolve_precision(precision: str, device: torch.device) -> str:
-    """The arithmetic to run: `auto` picks the fast path where the hardware has it.
-
-    auto: bf16 on a CPU with AMX, bf16 (or fp16 where bf16 is missing) on CUDA, fp32 otherwise.
+    auto: bf16 on a CPU whose bf16 products have a native unit and measure faster than float32's
+    (`capability.probe_cpu`), bf16 (or fp16 where bf16 is missing) on CUDA, fp32 otherwise.
     fp32 is the exact path that reproduces the authors' numbers.
     """
     if precision not in PRECISIONS:
         raise ValueError(f"precision: expected one of {', '.join(PRECISIONS)}, got {precision!r}")
     if precision != "auto":
-        return precision
+        if device.type == "cpu" and precision == "bf16" and probe_cpu(measure=False).bf16_unit is None:
+            return precision, "asked for, though bf16 products have no native unit on this CPU"
+        return precision, "asked for"
     if device.type == "cuda":
-        return "bf16" if torch.cuda.is_bf16_supported() else "fp16"
-    return "bf16" if cpu_has_amx_bf16() else "fp32"
+        if torch.cuda.is_bf16_supported():
+            return "bf16", "CUDA with bf16"
+        return "fp16", "CUDA without bf16"
+    return probe_cpu().pick()
 
 
 def physical_cores() -> int:
@@ -92,28 +86,29 @@ class Runtime:
     device: torch.device
     precision: str
     threads: int
+    why: str = "asked for"  # why this precision runs (`resolve_precision`)
 
     @property
     def dtype(self) -> torch.dtype:
         return DTYPES[self.precision]
 
     def describe(self) -> str:
+        """Device, precision, exact or fast path and why, threads."""
         path = "exact" if self.precision == "fp32" else "fast"
-        unit = " on AMX" if self.device.type == "cpu" and self.precision == "bf16" and cpu_has_amx_bf16() else ""
-        text = f"{self.device.type}, {self.precision}{unit} ({path} path), {self.threads} threads"
-        if self.device.type == "cpu" and self.precision == "bf16":
-            kernel = amx.status()
-            text += ", attention: " + (
-                "the AMX kernel" if kernel == "loaded" else f"torch's fused kernel (AMX kernel {kernel})"
-            )
-        return text
+        return f"{self.device.type}, {self.precision} ({path} path; {self.why}), {self.threads} threads"
+
+    def kernel_note(self) -> str:
+        """On the CPU in bf16 where none of the package's attention kernels loaded, why each did not;
+        else nothing."""
+        if self.device.type != "cpu" or self.precision != "bf16" or cpu_kernels.loaded() is not None:
+            return ""
+        return "; ".join(f"{kernel.name} {kernel.status()}" for kernel in cpu_kernels.KERNELS)
 
 
 def configure(device: str = "cpu", precision: str = "auto", threads: int | None = None) -> Runtime:
     """Resolve the options and set up torch for them (threads: one per physical core by default,
     so the node's executor threads do not oversubscribe the cores)."""
     dev = resolve_device(device)
-    prec = resolve_precision(precision, dev)
     if threads is not None and threads < 1:
         raise ValueError(f"threads: expected a positive number, got {threads}")
     n = threads or physical_cores()
@@ -121,4 +116,5 @@ def configure(device: str = "cpu", precision: str = "auto", threads: int | None 
         torch.set_num_threads(n)
         torch.set_flush_denormal(True)  # denormal floats are ~100x slower on x86 and never matter here
         keep_freed_memory()
-    return Runtime(device=dev, precision=prec, threads=n)
+    prec, why = resolve_precision(precision, dev)  # after the threads: the probe measures with them
+    return Runtime(device=dev, precision=prec, threads=n, why=why)

@@ -82,6 +82,19 @@ class ImageEncoderViT(nn.Module):
                 block.norm1.to(dtype)
                 block.norm2.to(dtype)
 
+    def attention_backends(self) -> str:
+        """The back-ends `attention.select` gives the global and the windowed blocks, for logs."""
+        names: dict[str, str] = {}
+        for block in self.blocks:
+            attn, kind = block.attn, "windows" if block.attn.window else "global blocks"
+            grid = (attn.window, attn.window) if attn.window else (self.config.grid_size, self.config.grid_size)
+            weight, head_dim = attn.qkv.weight, attn.rel_pos_h.shape[-1]
+            backend = attention.select(weight.dtype, weight.device, head_dim, grid, grid[0] * grid[1])
+            names.setdefault(kind, backend.name)
+        if len(set(names.values())) == 1:
+            return f"{next(iter(names.values()))} ({' and '.join(names)})"
+        return ", ".join(f"{kind} {name}" for kind, name in names.items())
+
     def _neck(self, tokens: torch.Tensor) -> torch.Tensor:
         """(B, H, W, C) tokens -> (B, 256, H, W), computed channels-last: the 1x1 convolution is a
         matrix product over the tokens and each LayerNorm2d a layer norm over the last axis, in

@@ -4,12 +4,13 @@
 query count) and says what key layout it needs; every back-end computes the same
 softmax(q k^T / sqrt(d) + bias) v:
 
-| back-end            | where                                           | key layout                   |
-| ------------------- | ----------------------------------------------- | ---------------------------- |
-| amx kernel          | bf16 on a CPU with AMX (`amx.status()`)         | exactly the grid's h * w     |
-| folded by quadrants | bf16/fp16 on a CPU, more than 1024 queries      | the grid's h * w             |
-| folded              | bf16/fp16 elsewhere, more than 1024 queries     | the grid's h * w             |
-| masked              | float32 (the exact path), and short sequences   | h * w, then `spare_keys` zeros |
+| back-end             | where                                                  | key layout                     |
+| -------------------- | ------------------------------------------------------ | ------------------------------ |
+| AMX kernel           | bf16 on a CPU with AMX (`cpu_kernels.AMX.status()`)    | exactly the grid's h * w       |
+| AVX-512-BF16 kernel  | bf16 on a CPU with AVX512-BF16 and no AMX              | exactly the grid's h * w       |
+| folded by quadrants  | bf16/fp16 on a CPU, more than 1024 queries             | the grid's h * w               |
+| folded               | bf16/fp16 elsewhere, more than 1024 queries            | the grid's h * w               |
+| masked               | float32 (the exact path), and short sequences          | h * w, then `spare_keys` zeros |
 
 Design notes and the invariants that make each one exact: docs/design/fast-path.md.
 """
@@ -22,7 +23,7 @@ from dataclasses import dataclass
 
 import torch
 
-from . import amx
+from . import cpu_kernels
 from .bias import rel_pos_terms
 from .folded import FUSED_CPU_ATTENTION, folded_attention
 from .masked import masked_attention, spare_keys
@@ -48,8 +49,9 @@ class Backend:
 def select(dtype: torch.dtype, device: torch.device, head_dim: int, key_grid: tuple[int, int], queries: int) -> Backend:
     """The back-end for `queries` queries of `head_dim` against an h x w `key_grid` of keys."""
     h, w = key_grid
-    if amx.runs(dtype, device, head_dim, key_grid):
-        return Backend("amx kernel", 0, amx.biased_attention)
+    kernel = cpu_kernels.kernel_for(dtype, device, head_dim, key_grid)
+    if kernel is not None:
+        return Backend(kernel.name, 0, kernel.attend)
     if dtype != torch.float32 and queries > FOLD_MIN_LENGTH:
         if device.type == "cpu" and FUSED_CPU_ATTENTION is not None and h % 2 == 0 and w % 2 == 0:
             return Backend("folded by quadrants", 0, functools.partial(folded_attention, quadrants=True))
