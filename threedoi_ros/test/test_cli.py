@@ -103,9 +103,27 @@ def test_bench_times_both_paths_and_prints_their_agreement(tmp_path, tiny_checkp
     assert exact_s > 0 and fast_s > 0 and ratio == pytest.approx(fast_s / exact_s, abs=0.01)
     assert 0.5 < float(rows["mask IoU, mean"][0]) <= 1.0 and "peak RSS MiB (own process)" in rows
     assert "of the floor" in proc.stdout and "fast: cpu, bf16" in proc.stdout
-    shares = [line.split("|")[1:-1] for line in proc.stdout.split("where the time goes")[1].splitlines() if line.startswith("| ")][1:]
+    assert "probe: torch ISA " in proc.stdout and "auto picks: " in proc.stdout
+    floors = [line.split("|")[1].strip() for line in proc.stdout.split("floors: ")[1].splitlines() if line.startswith("| ")]
+    assert floors[1:] == ["fp32", "bf16"]
+    shares = [line.split("|")[1:-1] for line in proc.stdout.split("where the time goes")[1].split("floors: ")[0].splitlines() if line.startswith("| ")][1:]
     assert [(c[0].strip(), c[1].strip()) for c in shares] == [("image encoding", "fp32"), ("5 queries", "fp32"), ("image encoding", "bf16"), ("5 queries", "bf16")]
     assert all(float(c[-1]) > 0 for c in shares)
 
     empty = run("bench", "--checkpoint", str(tiny_checkpoint), "--images", str(tmp_path / "nothing"))
     assert empty.returncode == 1 and "no .jpg/.png photos" in empty.stderr
+
+
+@pytest.mark.slow
+def test_bench_emulating_an_avx2_cpu_compares_with_the_best_low_precision_candidate(tmp_path, tiny_checkpoint):
+    """With the instruction set capped to AVX2 (in a fresh process: torch reads the caps at import),
+    auto picks the exact path; the bench still runs, timing a low-precision candidate beside it."""
+    photos = tmp_path / "photos"
+    photos.mkdir()
+    (photos / PHOTO.name).write_bytes(PHOTO.read_bytes())
+    args = ["--images", str(photos), "--repeats", "1", "--points", "1", "--skip-memory", "--emulate", "avx2"]
+    proc = run("bench", "--checkpoint", str(tiny_checkpoint), *args)
+    assert proc.returncode == 0, proc.stderr
+    assert "instruction-set caps: ATEN_CPU_CAPABILITY=avx2 ONEDNN_MAX_CPU_ISA=AVX2 MKL_ENABLE_INSTRUCTIONS=AVX2" in proc.stdout
+    assert "probe: torch ISA AVX2" in proc.stdout and "auto picks: fp32 (no native bf16" in proc.stdout
+    assert "the best low-precision candidate here" in proc.stdout and "best floor: fp32 products" in proc.stdout

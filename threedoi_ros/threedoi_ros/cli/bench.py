@@ -1,20 +1,26 @@
 """`threedoi bench`: the exact (fp32) and the fast path side by side on the same photos.
 
-Prints per-stage times with the fast/exact ratio, the peak memory of each path, how closely the
-fast path agrees with the exact one, and the fraction of the bf16 arithmetic floor the fast
-encoder reaches. Synthetic weights cost exactly what the real ones do; `--synthetic` uses them
-only when asked (timings are then real, agreement figures are indicative only).
+Prints what the capability probe found and which path `auto` picks and why; per-stage times with
+the fast/exact ratio; the peak memory of each path; how closely the fast path agrees with the
+exact one; where each stage's time goes; and each path's encoding against the arithmetic floor of
+every product precision, measured on the spot. Where `auto` picks the exact path, the fast column
+is the best low-precision candidate, for comparison. Synthetic weights cost exactly what the real
+ones do; `--synthetic` uses them only when asked (timings are then real, agreement figures are
+indicative only).
 """
 
 from __future__ import annotations
 
 import argparse
+import os
+import sys
 import tempfile
 import time
 from pathlib import Path
 
 import torch
 
+from ..inference.capability import CpuProbe
 from ..io.images import read_rgb
 from .common import CommandError
 
@@ -35,14 +41,35 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--device", default="cpu", choices=DEVICES)
     p.add_argument(
-        "--fast", default="auto", choices=("auto", "bf16", "fp16"), help="the fast path's precision (default auto)"
+        "--fast",
+        default="auto",
+        choices=("auto", "bf16", "fp16"),
+        help="the fast path's precision (default: auto's, or the best low-precision candidate where auto picks fp32)",
     )
     p.add_argument("--points", type=int, default=5, help="query points per photo for the agreement figures (default 5)")
     p.add_argument("--repeats", type=int, default=3, help="timed runs per stage (default 3)")
     p.add_argument(
         "--skip-memory", action="store_true", help="do not start the two child processes that measure peak memory"
     )
+    p.add_argument(
+        "--emulate",
+        choices=("avx2",),
+        help="run again in a process whose instruction set is capped to that CPU class (ATEN_CPU_CAPABILITY, "
+        "ONEDNN_MAX_CPU_ISA and MKL_ENABLE_INSTRUCTIONS must be set before torch is imported)",
+    )
     p.set_defaults(run=run)
+
+
+def _emulated(args: argparse.Namespace) -> int:
+    """Run this bench in a fresh process with the instruction-set caps of `args.emulate`."""
+    from ..inference.benchmark import EMULATIONS
+
+    argv = ["bench", "--images", args.images, "--device", args.device, "--fast", args.fast]
+    argv += ["--points", str(args.points), "--repeats", str(args.repeats)]
+    argv += ["--checkpoint", args.checkpoint] if args.checkpoint else ["--synthetic"]
+    argv += ["--skip-memory"] if args.skip_memory else []
+    sys.stdout.flush()
+    os.execve(sys.executable, [sys.executable, "-m", "threedoi_ros.cli", *argv], os.environ | EMULATIONS[args.emulate])
 
 
 def _photos(folder: Path) -> list[Path]:
@@ -57,10 +84,17 @@ def _photos(folder: Path) -> list[Path]:
 def run(args: argparse.Namespace) -> int:
     from ..checkpoint import make_test_checkpoint
     from ..inference import benchmark as bm
+    from ..inference.capability import probe_cpu
     from ..inference.predictor import Predictor
+    from ..inference.runtime import resolve_device, resolve_precision
 
+    if args.emulate:
+        return _emulated(args)
     paths = _photos(Path(args.images))
     photos = [read_rgb(p) for p in paths]
+    device = resolve_device(args.device)
+    auto, why = resolve_precision("auto", device)
+    fast_precision = args.fast if args.fast != "auto" else auto if auto != "fp32" else bm.best_low_precision(device)
     with tempfile.TemporaryDirectory() as tmp:
         checkpoint = (
             Path(args.checkpoint) if args.checkpoint else make_test_checkpoint(Path(tmp) / "synthetic_vit_b.pth")
@@ -68,9 +102,7 @@ def run(args: argparse.Namespace) -> int:
         start = time.perf_counter()
         exact = Predictor.from_checkpoint(checkpoint, device=args.device, precision="fp32")
         load_s = time.perf_counter() - start
-        fast = Predictor.from_checkpoint(checkpoint, device=args.device, precision=args.fast)
-        if fast.precision == "fp32":
-            raise CommandError("this device has no fast path (no AMX bf16, no CUDA): only fp32 runs here")
+        fast = Predictor.from_checkpoint(checkpoint, device=args.device, precision=fast_precision)
         memory = (
             {}
             if args.skip_memory
@@ -79,28 +111,34 @@ def run(args: argparse.Namespace) -> int:
 
         timed = photos[0]
         t_exact, t_fast = bm.time_paths([exact, fast], timed, args.repeats)
-        shares = bm.stage_time_shares([exact, fast], timed) if args.device == "cpu" else None
+        shares = bm.stage_time_shares([exact, fast], timed) if device.type == "cpu" else None
         agreement = bm.fidelity(exact, fast, photos, args.points)
         flops = bm.encoder_flops(exact, timed)  # the model's arithmetic, not the fast path's folded attention
-        rate = bm.bf16_gemm_rate()
+        rates = _floor_rates(device, fast.precision, probe_cpu() if device.type == "cpu" else None)
 
-    print(f"machine: {bm.cpu_model()}; torch {torch.__version__}; exact: {exact.describe()}; fast: {fast.describe()}")
+    print(f"machine: {bm.cpu_model()}; torch {torch.__version__}; instruction-set caps: {bm.isa_caps()}")
+    if device.type == "cpu":
+        print(f"probe: {probe_cpu().findings()}")
+    print(f"auto picks: {auto} ({why})")
+    if args.fast == "auto" and auto == "fp32":
+        print(f"the fast column is {fast.precision}, the best low-precision candidate here, for comparison")
+    print(f"exact: {exact.describe()}\nfast: {fast.describe()}")
     print(
         f"photo timed: {paths[0].name} ({timed.shape[1]}x{timed.shape[0]}); checkpoint load {load_s:.2f} s; "
         f"median of {args.repeats} runs, the two paths taking turns\n"
     )
     rows = []
-    for name, attr, target_exact, target_fast in (
-        ("image encoding (set_image)", "encode", "<= 5.0", "<= 1.0"),
-        ("decode, per query", "decode_per_query", "", ""),
-        ("postprocess, 5 queries", "postprocess", "", ""),
-        ("5 queries on an encoded image", "five_queries", "<= 0.150", "<= 0.100"),
-        ("whole predict, 5 queries", "whole_five", "<= 5.5", "<= 1.3"),
-        ("predict, 1 query", "predict_1", "", ""),
-        ("predict, 15 queries", "predict_15", "", ""),
+    for name, attr in (
+        ("image encoding (set_image)", "encode"),
+        ("decode, per query", "decode_per_query"),
+        ("postprocess, 5 queries", "postprocess"),
+        ("5 queries on an encoded image", "five_queries"),
+        ("whole predict, 5 queries", "whole_five"),
+        ("predict, 1 query", "predict_1"),
+        ("predict, 15 queries", "predict_15"),
     ):
         e, f = getattr(t_exact, attr), getattr(t_fast, attr)
-        rows.append([name, f"{e:.3f}", f"{f:.3f}", f"{f / e:.2f}", target_exact, target_fast])
+        rows.append([name, f"{e:.3f}", f"{f:.3f}", f"{f / e:.2f}"])
     if memory:
         rows.append(
             [
@@ -108,16 +146,9 @@ def run(args: argparse.Namespace) -> int:
                 f"{memory['fp32']:.0f}",
                 f"{memory[fast.precision]:.0f}",
                 f"{memory[fast.precision] / memory['fp32']:.2f}",
-                "<= 2500",
-                "<= 2500",
             ]
         )
-    print(
-        bm.format_table(
-            ["stage (seconds)", "exact fp32", f"fast {fast.precision}", "fast/exact", "target exact", "target fast"],
-            rows,
-        )
-    )
+    print(bm.format_table(["stage (seconds)", "exact fp32", f"fast {fast.precision}", "fast/exact"], rows))
 
     print(f"\nfast vs exact on {agreement.queries} queries ({args.points} per photo, {len(photos)} photos):")
     fid_rows = [
@@ -149,10 +180,48 @@ def run(args: argparse.Namespace) -> int:
             )
         )
 
-    floor = flops / (rate * 1e9)
+    print(f"\nfloors: {flops / 1e9:.0f} GFLOP of matrix products per encoding over each precision's product rate now")
+    floor_rows = []
+    for precision, (rate, shapes) in rates.items():
+        floor = flops / (rate * 1e9)
+        floor_rows.append(
+            [
+                precision,
+                f"{rate:.0f} ({shapes})",
+                f"{floor:.3f}",
+                f"{t_exact.encode / floor:.2f}x",
+                f"{t_fast.encode / floor:.2f}x",
+            ]
+        )
     print(
-        f"\nbf16 floor: {flops / 1e9:.0f} GFLOP of matrix products per encoding / {rate:.0f} GFLOP/s "
-        f"bf16 GEMM measured now = {floor:.3f} s; the fast encoding takes {t_fast.encode:.3f} s: "
-        f"{100 * floor / t_fast.encode:.0f}% of the floor"
+        bm.format_table(
+            ["products in", "GFLOP/s", "floor s", "exact encoding / floor", f"fast {fast.precision} encoding / floor"],
+            floor_rows,
+        )
     )
+    best = max(rates, key=lambda p: rates[p][0])
+    best_floor = flops / (rates[best][0] * 1e9)
+    auto_encode = t_fast.encode if auto == fast.precision else t_exact.encode if auto == "fp32" else None
+    if auto_encode is not None:
+        print(
+            f"best floor: {best} products, {best_floor:.3f} s; auto's path ({auto}) encodes in {auto_encode:.3f} s: "
+            f"{auto_encode / best_floor:.2f}x that floor ({100 * best_floor / auto_encode:.0f}% of the floor)"
+        )
     return 0
+
+
+def _floor_rates(device: torch.device, fast: str, probe: CpuProbe | None) -> dict[str, tuple[float, str]]:
+    """(GFLOP/s, which shapes) per product precision for the floors: float32 and the fast path's,
+    on the encoder's shapes; on a CPU where bf16 has no native unit, bf16 on one smaller shape
+    only (its products run in reference code there, seconds each)."""
+    from ..inference import benchmark as bm
+    from ..inference.runtime import DTYPES
+
+    rates = {"fp32": (bm.gemm_rate(torch.float32, device, repeats=5), "encoder shapes")}
+    if device.type == "cpu" and fast == "bf16" and probe is not None and probe.bf16_unit is None:
+        rates["bf16"] = (bm.gemm_rate(torch.bfloat16, device, [(1024, 768, 768)], repeats=2), "1024x768x768 only")
+    elif device.type == "cpu" and fast == "fp16":
+        rates["fp16"] = (bm.gemm_rate(torch.float16, device, [(1024, 768, 768)], repeats=2), "1024x768x768 only")
+    else:
+        rates[fast] = (bm.gemm_rate(DTYPES[fast], device), "encoder shapes")
+    return rates

@@ -25,6 +25,7 @@ from ..heads import HEADS, box_centers, decode_axis_head
 from .predictor import Predictor
 from .preprocess import image_to_input
 from .results import QueryResult
+from .runtime import DTYPES
 
 
 def cpu_model() -> str:
@@ -181,28 +182,55 @@ def encoder_flops(predictor: Predictor, rgb: np.ndarray) -> float:
     return float(counter.get_total_flops())
 
 
-def bf16_gemm_rate(
-    shapes: Sequence[tuple[int, int, int]] = (
-        (4096, 768, 2304),
-        (4096, 768, 768),
-        (4096, 768, 3072),
-        (4096, 3072, 768),
-    ),
+# The encoder's linear layers as (tokens, in, out): the shapes whose rate sets its floor.
+ENCODER_SHAPES = ((4096, 768, 2304), (4096, 768, 768), (4096, 768, 3072), (4096, 3072, 768))
+
+# What `threedoi bench --emulate` sets before torch is imported, to cap this CPU to another class.
+EMULATIONS = {"avx2": {"ATEN_CPU_CAPABILITY": "avx2", "ONEDNN_MAX_CPU_ISA": "AVX2", "MKL_ENABLE_INSTRUCTIONS": "AVX2"}}
+# Variables that cap the instruction set torch, oneDNN or MKL use (reported by the bench).
+ISA_VARIABLES = ("ATEN_CPU_CAPABILITY", "ONEDNN_MAX_CPU_ISA", "DNNL_MAX_CPU_ISA", "MKL_ENABLE_INSTRUCTIONS")
+
+
+def gemm_rate(
+    dtype: torch.dtype,
+    device: torch.device,
+    shapes: Sequence[tuple[int, int, int]] = ENCODER_SHAPES,
     repeats: int = 10,
 ) -> float:
-    """GFLOP/s of bf16 matrix products of the encoder's (tokens, in, out) shapes, measured now.
+    """GFLOP/s of matrix products of `shapes` = (tokens, in, out) in `dtype` on `device`, now.
 
     The fastest of the repeats: a floor is what the hardware reaches, and on a shared VM the
     median moved by a third between runs."""
     total_flop, total_s = 0.0, 0.0
+
+    def product() -> None:
+        torch.nn.functional.linear(a, w)
+        if device.type == "cuda":
+            torch.cuda.synchronize(device)
+
     with torch.inference_mode():
         for m, k, n in shapes:
-            a = torch.randn(m, k).bfloat16()
-            w = torch.randn(n, k).bfloat16()
-            torch.nn.functional.linear(a, w)
-            total_s += min(seconds(lambda: torch.nn.functional.linear(a, w)) for _ in range(repeats))
+            a = torch.randn(m, k, device=device).to(dtype)
+            w = torch.randn(n, k, device=device).to(dtype)
+            product()
+            total_s += min(seconds(product) for _ in range(repeats))
             total_flop += 2.0 * m * k * n
     return total_flop / total_s / 1e9
+
+
+def best_low_precision(device: torch.device) -> str:
+    """The low-precision path to compare with where `auto` picks the exact one: of bf16 and fp16,
+    the one whose products measure faster here (on CUDA, what `auto` picks)."""
+    if device.type == "cuda":
+        return "bf16" if torch.cuda.is_bf16_supported() else "fp16"
+    shape = [(1024, 768, 768)]
+    rates = {name: gemm_rate(DTYPES[name], device, shape, repeats=2) for name in ("bf16", "fp16")}
+    return max(rates, key=rates.__getitem__)
+
+
+def isa_caps() -> str:
+    """The instruction-set caps set in this process's environment, or 'none'."""
+    return " ".join(f"{name}={os.environ[name]}" for name in ISA_VARIABLES if name in os.environ) or "none"
 
 
 # Where a stage's time goes, by the profiler's name for each kernel (self time, calling thread).
