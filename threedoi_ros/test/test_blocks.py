@@ -424,7 +424,8 @@ def test_patch_embedding_equals_the_strided_convolution():
 def test_bf16_linear_with_its_epilogue_equals_linear_then_activation(act):
     from threedoi_ros.network import layers
 
-    assert layers._HAS_ONEDNN_LINEAR  # the x86 CPU build has oneDNN: the fused call is the one under test
+    # Where oneDNN runs bf16 natively the fused call is the one under test; elsewhere torch's linear.
+    assert layers._HAS_ONEDNN_LINEAR == bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
     torch.manual_seed(0)
     layer = torch.nn.Linear(96, 200).bfloat16()
     x = torch.randn(2, 7, 96)

@@ -115,9 +115,10 @@ def test_bench_times_both_paths_and_prints_their_agreement(tmp_path, tiny_checkp
 
 
 @pytest.mark.slow
-def test_bench_emulating_an_avx2_cpu_compares_with_the_best_low_precision_candidate(tmp_path, tiny_checkpoint):
+def test_bench_emulating_an_avx2_cpu_times_the_exact_path_against_every_floor(tmp_path, tiny_checkpoint):
     """With the instruction set capped to AVX2 (in a fresh process: torch reads the caps at import),
-    auto picks the exact path; the bench still runs, timing a low-precision candidate beside it."""
+    auto picks the exact path and no low-precision candidate is timed (its products run in
+    reference code there); the floors still show every precision's product rate."""
     photos = tmp_path / "photos"
     photos.mkdir()
     (photos / PHOTO.name).write_bytes(PHOTO.read_bytes())
@@ -126,4 +127,7 @@ def test_bench_emulating_an_avx2_cpu_compares_with_the_best_low_precision_candid
     assert proc.returncode == 0, proc.stderr
     assert "instruction-set caps: ATEN_CPU_CAPABILITY=avx2 ONEDNN_MAX_CPU_ISA=AVX2 MKL_ENABLE_INSTRUCTIONS=AVX2" in proc.stdout
     assert "probe: torch ISA AVX2" in proc.stdout and "auto picks: fp32 (no native bf16" in proc.stdout
-    assert "the best low-precision candidate here" in proc.stdout and "best floor: fp32 products" in proc.stdout
+    assert "no fast column: bf16 and fp16 products have no native unit here" in proc.stdout
+    assert "best floor: fp32 products" in proc.stdout and "fast/exact" not in proc.stdout
+    floors = [line.split("|")[1].strip() for line in proc.stdout.split("floors: ")[1].splitlines() if line.startswith("| ")]
+    assert floors[1:] == ["fp32", "bf16", "fp16"]

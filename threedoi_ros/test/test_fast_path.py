@@ -11,11 +11,10 @@ import pytest
 import torch
 
 from threedoi_ros import Predictor
-from threedoi_ros.inference.benchmark import compare, encoder_flops, time_shares
-from threedoi_ros.network.transformer import Attention, reduced_precision_products
+from threedoi_ros.inference.benchmark import compare, encoder_flops, fidelity, time_shares
 from threedoi_ros.inference.capability import probe_cpu
 from threedoi_ros.inference.runtime import configure, keep_freed_memory, physical_cores
-
+from threedoi_ros.network.transformer import Attention, reduced_precision_products
 
 THREEDOI = str(Path(sys.executable).parent / "threedoi")
 
@@ -46,7 +45,11 @@ def test_low_precision_encoder_agrees_with_fp32(tiny_checkpoint, tiny_predictor,
     assert layer.cross_attn_token_to_image.reduced_precision and layer.cross_attn_image_to_token.reduced_precision
     assert mask.transformer.final_attn_token_to_image.reduced_precision
     assert not layer.self_attn.reduced_precision  # the tokens' own attention stays exact
-    assert not any(getattr(m, "reduced_precision", False) for d in (tiny_predictor.net, fast.net.depth_decoder) for m in d.modules())
+    assert not any(
+        getattr(m, "reduced_precision", False)
+        for d in (tiny_predictor.net, fast.net.depth_decoder)
+        for m in d.modules()
+    )
 
     points = np.array([[100.0, 100.0], [960.0, 540.0], [1500.0, 900.0], [40.0, 1000.0]])
     exact_results = tiny_predictor.predict_image(photo, points)
@@ -58,6 +61,16 @@ def test_low_precision_encoder_agrees_with_fp32(tiny_checkpoint, tiny_predictor,
     assert figures["iou"].min() > 0.9 and figures["sim"].min() > 0.9
     for r in fast_results:
         assert np.isfinite(r.mask_logits).all() and np.isfinite(r.affordance).all()
+
+
+@pytest.mark.parametrize("precision", ["bf16", "fp16"])
+def test_fast_path_meets_its_fidelity_bounds_against_the_exact_path(tiny_checkpoint, tiny_predictor, photos, precision):
+    """The bounds of docs/design/fast-path.md, as `threedoi bench` checks them: every photo, 5
+    queries each (synthetic weights of the tiny model; the bench measures ViT-B)."""
+    fast = Predictor.from_checkpoint(tiny_checkpoint, precision=precision)
+    agreement = fidelity(tiny_predictor, fast, list(photos.values()), 5)
+    assert agreement.queries == 5 * len(photos)
+    assert agreement.within_bounds(), [check for check in agreement.checks() if not check[-1]]
 
 
 def test_exact_path_is_unchanged_by_the_fast_one(tiny_checkpoint, tiny_predictor, photo):

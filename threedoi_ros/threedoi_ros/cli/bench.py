@@ -93,8 +93,14 @@ def run(args: argparse.Namespace) -> int:
     paths = _photos(Path(args.images))
     photos = [read_rgb(p) for p in paths]
     device = resolve_device(args.device)
+    probe = probe_cpu() if device.type == "cpu" else None
     auto, why = resolve_precision("auto", device)
-    fast_precision = args.fast if args.fast != "auto" else auto if auto != "fp32" else bm.best_low_precision(device)
+    if args.fast != "auto":
+        fast_precision = args.fast
+    elif auto != "fp32":
+        fast_precision = auto
+    else:
+        fast_precision = bm.low_precision_candidate(device, probe.bf16_unit if probe else None)
     with tempfile.TemporaryDirectory() as tmp:
         checkpoint = (
             Path(args.checkpoint) if args.checkpoint else make_test_checkpoint(Path(tmp) / "synthetic_vit_b.pth")
@@ -102,31 +108,41 @@ def run(args: argparse.Namespace) -> int:
         start = time.perf_counter()
         exact = Predictor.from_checkpoint(checkpoint, device=args.device, precision="fp32")
         load_s = time.perf_counter() - start
-        fast = Predictor.from_checkpoint(checkpoint, device=args.device, precision=fast_precision)
+        fast = (
+            Predictor.from_checkpoint(checkpoint, device=args.device, precision=fast_precision)
+            if fast_precision
+            else None
+        )
+        predictors = [exact, fast] if fast else [exact]
         memory = (
             {}
             if args.skip_memory
-            else {p: bm.peak_memory_of_path(checkpoint, p, paths[0], args.device) for p in ("fp32", fast.precision)}
+            else {
+                p.precision: bm.peak_memory_of_path(checkpoint, p.precision, paths[0], args.device) for p in predictors
+            }
         )
 
         timed = photos[0]
-        t_exact, t_fast = bm.time_paths([exact, fast], timed, args.repeats)
-        shares = bm.stage_time_shares([exact, fast], timed) if device.type == "cpu" else None
-        agreement = bm.fidelity(exact, fast, photos, args.points)
+        times = bm.time_paths(predictors, timed, args.repeats)
+        shares = bm.stage_time_shares(predictors, timed) if device.type == "cpu" else None
+        agreement = bm.fidelity(exact, fast, photos, args.points) if fast else None
         flops = bm.encoder_flops(exact, timed)  # the model's arithmetic, not the fast path's folded attention
-        rates = _floor_rates(device, fast.precision, probe_cpu() if device.type == "cpu" else None)
+        rates = _floor_rates(device, fast_precision, probe)
 
     print(f"machine: {bm.cpu_model()}; torch {torch.__version__}; instruction-set caps: {bm.isa_caps()}")
-    if device.type == "cpu":
-        print(f"probe: {probe_cpu().findings()}")
+    if probe is not None:
+        print(f"probe: {probe.findings()}")
     print(f"auto picks: {auto} ({why})")
-    if args.fast == "auto" and auto == "fp32":
+    if fast is None:
+        print("no fast column: bf16 and fp16 products have no native unit here (their rates are among the floors)")
+    elif args.fast == "auto" and auto == "fp32":
         print(f"the fast column is {fast.precision}, the best low-precision candidate here, for comparison")
-    print(f"exact: {exact.describe()}\nfast: {fast.describe()}")
+    print("\n".join(f"{name}: {p.describe()}" for name, p in zip(("exact", "fast"), predictors)))
     print(
         f"photo timed: {paths[0].name} ({timed.shape[1]}x{timed.shape[0]}); checkpoint load {load_s:.2f} s; "
-        f"median of {args.repeats} runs, the two paths taking turns\n"
+        f"median of {args.repeats} runs{', the two paths taking turns' if fast else ''}\n"
     )
+    header = ["stage (seconds)", "exact fp32", *([f"fast {fast.precision}", "fast/exact"] if fast else [])]
     rows = []
     for name, attr in (
         ("image encoding (set_image)", "encode"),
@@ -137,29 +153,17 @@ def run(args: argparse.Namespace) -> int:
         ("predict, 1 query", "predict_1"),
         ("predict, 15 queries", "predict_15"),
     ):
-        e, f = getattr(t_exact, attr), getattr(t_fast, attr)
-        rows.append([name, f"{e:.3f}", f"{f:.3f}", f"{f / e:.2f}"])
+        rows.append([name, *_columns([getattr(t, attr) for t in times], "{:.3f}")])
     if memory:
-        rows.append(
-            [
-                "peak RSS MiB (own process)",
-                f"{memory['fp32']:.0f}",
-                f"{memory[fast.precision]:.0f}",
-                f"{memory[fast.precision] / memory['fp32']:.2f}",
-            ]
-        )
-    print(bm.format_table(["stage (seconds)", "exact fp32", f"fast {fast.precision}", "fast/exact"], rows))
+        rows.append(["peak RSS MiB (own process)", *_columns(list(memory.values()), "{:.0f}")])
+    print(bm.format_table(header, rows))
 
-    print(f"\nfast vs exact on {agreement.queries} queries ({args.points} per photo, {len(photos)} photos):")
-    fid_rows = [
-        ["mask IoU, mean", f"{agreement.mask_iou_mean:.4f}", ">= 0.98"],
-        ["mask IoU, min", f"{agreement.mask_iou_min:.4f}", ">= 0.95"],
-        *[[f"same {head} class", f"{100 * v:.1f}%", ">= 98%"] for head, v in agreement.argmax_agreement.items()],
-        ["affordance SIM, mean", f"{agreement.affordance_sim_mean:.4f}", ">= 0.95"],
-        ["axis EA-score, mean", f"{agreement.axis_ea_mean:.4f}", ">= 0.95"],
-        ["depth relative error", f"{100 * agreement.depth_relative_error:.2f}%", "<= 2%"],
-    ]
-    print(bm.format_table(["agreement", "value", "target"], fid_rows))
+    if agreement is not None:
+        print(f"\nfast vs exact on {agreement.queries} queries ({args.points} per photo, {len(photos)} photos):")
+        checks = agreement.checks()
+        rows = [[figure, value, bound, "yes" if met else "NO"] for figure, value, bound, met in checks]
+        print(bm.format_table(["agreement", "value", "bound", "met"], rows))
+        print(f"within the fidelity bounds: {'yes' if agreement.within_bounds() else 'NO'}")
 
     if shares is not None:
         print("\nwhere the time goes (one profiled run per stage; operators' self time on the calling thread):")
@@ -185,43 +189,41 @@ def run(args: argparse.Namespace) -> int:
     for precision, (rate, shapes) in rates.items():
         floor = flops / (rate * 1e9)
         floor_rows.append(
-            [
-                precision,
-                f"{rate:.0f} ({shapes})",
-                f"{floor:.3f}",
-                f"{t_exact.encode / floor:.2f}x",
-                f"{t_fast.encode / floor:.2f}x",
-            ]
+            [precision, f"{rate:.0f} ({shapes})", f"{floor:.3f}", *(f"{t.encode / floor:.2f}x" for t in times)]
         )
-    print(
-        bm.format_table(
-            ["products in", "GFLOP/s", "floor s", "exact encoding / floor", f"fast {fast.precision} encoding / floor"],
-            floor_rows,
-        )
-    )
+    encodings = ["exact encoding / floor", *([f"fast {fast.precision} encoding / floor"] if fast else [])]
+    print(bm.format_table(["products in", "GFLOP/s", "floor s", *encodings], floor_rows))
     best = max(rates, key=lambda p: rates[p][0])
     best_floor = flops / (rates[best][0] * 1e9)
-    auto_encode = t_fast.encode if auto == fast.precision else t_exact.encode if auto == "fp32" else None
-    if auto_encode is not None:
+    auto_times = next((t for p, t in zip(predictors, times) if p.precision == auto), None)
+    if auto_times is not None:
+        encode = auto_times.encode
         print(
-            f"best floor: {best} products, {best_floor:.3f} s; auto's path ({auto}) encodes in {auto_encode:.3f} s: "
-            f"{auto_encode / best_floor:.2f}x that floor ({100 * best_floor / auto_encode:.0f}% of the floor)"
+            f"best floor: {best} products, {best_floor:.3f} s; auto's path ({auto}) encodes in {encode:.3f} s: "
+            f"{encode / best_floor:.2f}x that floor ({100 * best_floor / encode:.0f}% of the floor)"
         )
     return 0
 
 
-def _floor_rates(device: torch.device, fast: str, probe: CpuProbe | None) -> dict[str, tuple[float, str]]:
+def _columns(values: list[float], form: str) -> list[str]:
+    """The exact path's value, then the fast path's and its ratio to the exact one, if timed."""
+    cells = [form.format(v) for v in values]
+    return cells + [f"{values[1] / values[0]:.2f}"] if len(values) == 2 else cells
+
+
+def _floor_rates(device: torch.device, fast: str | None, probe: CpuProbe | None) -> dict[str, tuple[float, str]]:
     """(GFLOP/s, which shapes) per product precision for the floors: float32 and the fast path's,
-    on the encoder's shapes; on a CPU where bf16 has no native unit, bf16 on one smaller shape
-    only (its products run in reference code there, seconds each)."""
+    on the encoder's shapes; on a CPU where bf16 has no native unit, bf16 and fp16 (or the fast
+    one) on one smaller shape only (their products run in reference code there, seconds each)."""
     from ..inference import benchmark as bm
     from ..inference.runtime import DTYPES
 
     rates = {"fp32": (bm.gemm_rate(torch.float32, device, repeats=5), "encoder shapes")}
-    if device.type == "cpu" and fast == "bf16" and probe is not None and probe.bf16_unit is None:
-        rates["bf16"] = (bm.gemm_rate(torch.bfloat16, device, [(1024, 768, 768)], repeats=2), "1024x768x768 only")
-    elif device.type == "cpu" and fast == "fp16":
-        rates["fp16"] = (bm.gemm_rate(torch.float16, device, [(1024, 768, 768)], repeats=2), "1024x768x768 only")
-    else:
-        rates[fast] = (bm.gemm_rate(DTYPES[fast], device), "encoder shapes")
+    native = device.type == "cuda" or (probe is not None and probe.bf16_unit is not None and fast != "fp16")
+    for precision in [fast] if fast else ["bf16", "fp16"]:
+        if native:
+            rates[precision] = (bm.gemm_rate(DTYPES[precision], device), "encoder shapes")
+        else:
+            small = [(1024, 768, 768)]
+            rates[precision] = (bm.gemm_rate(DTYPES[precision], device, small, repeats=2), "1024x768x768 only")
     return rates

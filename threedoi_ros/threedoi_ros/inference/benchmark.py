@@ -25,7 +25,6 @@ from ..heads import HEADS, box_centers, decode_axis_head
 from .predictor import Predictor
 from .preprocess import image_to_input
 from .results import QueryResult
-from .runtime import DTYPES
 
 
 def cpu_model() -> str:
@@ -119,6 +118,30 @@ class Fidelity:
     affordance_sim_mean: float
     axis_ea_mean: float
     depth_relative_error: float  # mean over images of |fast - exact|_1 / |exact|_1 (raw depth)
+
+    def checks(self) -> list[tuple[str, str, str, bool]]:
+        """(figure, value, bound, met) for each fidelity bound of the fast path
+        (docs/design/fast-path.md#fidelity-bounds)."""
+        rows = [
+            ("mask IoU, mean", f"{self.mask_iou_mean:.4f}", ">= 0.98", self.mask_iou_mean >= 0.98),
+            ("mask IoU, min", f"{self.mask_iou_min:.4f}", ">= 0.95", self.mask_iou_min >= 0.95),
+        ]
+        rows += [
+            (f"same {head} class", f"{100 * v:.1f}%", ">= 98%", v >= 0.98) for head, v in self.argmax_agreement.items()
+        ]
+        return rows + [
+            ("affordance SIM, mean", f"{self.affordance_sim_mean:.4f}", ">= 0.95", self.affordance_sim_mean >= 0.95),
+            ("axis EA-score, mean", f"{self.axis_ea_mean:.4f}", ">= 0.95", self.axis_ea_mean >= 0.95),
+            (
+                "depth relative error",
+                f"{100 * self.depth_relative_error:.2f}%",
+                "<= 2%",
+                self.depth_relative_error <= 0.02,
+            ),
+        ]
+
+    def within_bounds(self) -> bool:
+        return all(met for *_, met in self.checks())
 
 
 def compare(exact: Sequence[QueryResult], fast: Sequence[QueryResult]) -> dict[str, np.ndarray]:
@@ -220,14 +243,14 @@ def gemm_rate(
     return total_flop / total_s / 1e9
 
 
-def best_low_precision(device: torch.device) -> str:
-    """The low-precision path to compare with where `auto` picks the exact one: of bf16 and fp16,
-    the one whose products measure faster here (on CUDA, what `auto` picks)."""
+def low_precision_candidate(device: torch.device, bf16_unit: str | None) -> str | None:
+    """The low-precision path to time beside the exact one where `auto` picks the exact one: on
+    CUDA what `auto` would pick there; on a CPU with a native bf16 unit (`bf16_unit`, which
+    measured too little faster than float32 to be picked), bf16; on any other CPU none: bf16 and
+    fp16 products run in reference code there, minutes per encoding."""
     if device.type == "cuda":
         return "bf16" if torch.cuda.is_bf16_supported() else "fp16"
-    shape = [(1024, 768, 768)]
-    rates = {name: gemm_rate(DTYPES[name], device, shape, repeats=2) for name in ("bf16", "fp16")}
-    return max(rates, key=rates.__getitem__)
+    return "bf16" if bf16_unit is not None else None
 
 
 def isa_caps() -> str:

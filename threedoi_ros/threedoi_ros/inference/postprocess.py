@@ -55,29 +55,48 @@ def low_res_to_model_frame(maps: torch.Tensor, size: tuple[int, int]) -> torch.T
 def resize_maps(maps: np.ndarray, size: tuple[int, int]) -> np.ndarray:
     """(N, h, w) float maps -> (N, *size) with the same bilinear (half-pixel) rule; identity if equal.
 
-    The maps are resized as the channels of one image: the same arithmetic per pixel, and faster
-    than N one-channel images. A strided float32 array (the model frame is a crop) is read in
-    place rather than copied first."""
+    A strided float32 array (the model frame is a crop) is read in place rather than copied first."""
     if maps.shape[-2:] == tuple(size):
         return maps
     maps = np.asarray(maps, dtype=np.float32)
     if min(maps.strides) < 0:  # torch cannot view reversed axes
         maps = np.ascontiguousarray(maps)
-    t = torch.from_numpy(maps)[None]
-    return F.interpolate(t, size=tuple(size), mode="bilinear", align_corners=False)[0].numpy()
+    return resize_tensor_maps(torch.from_numpy(maps), size).numpy()
+
+
+def resize_tensor_maps(maps: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
+    """`resize_maps` for (N, h, w) float32 maps on any device, on that device.
+
+    The maps are resized as the channels of one image: the same arithmetic per pixel, and faster
+    than N one-channel images."""
+    if maps.shape[-2:] == tuple(size):
+        return maps
+    return F.interpolate(maps[None], size=tuple(size), mode="bilinear", align_corners=False)[0]
 
 
 def box_from_mask(mask: np.ndarray) -> np.ndarray:
-    """Tight box (x_min, y_min, x_max, y_max) of a model-frame mask, normalised by (1024, 768).
+    """`boxes_from_masks` of one (H, W) bool mask, as a (4,) float32 array."""
+    return boxes_from_masks(torch.from_numpy(np.asarray(mask, dtype=bool))[None])[0].numpy()
+
+
+def boxes_from_masks(masks: torch.Tensor) -> torch.Tensor:
+    """(N, H, W) bool model-frame masks -> (N, 4) float32 tight boxes (x_min, y_min, x_max, y_max)
+    normalised by (W, H), on the masks' device (no synchronisation with the host).
 
     Max is inclusive (pixel indices). An empty mask gives the full-image box, as the authors'
     evaluation does.
     """
-    height, width = mask.shape
-    cols = np.flatnonzero(mask.any(axis=0))
-    rows = np.flatnonzero(mask.any(axis=1))
-    if cols.size == 0:
-        x0, y0, x1, y1 = 0, 0, width - 1, height - 1
-    else:
-        x0, x1, y0, y1 = cols[0], cols[-1], rows[0], rows[-1]
-    return np.array([x0 / width, y0 / height, x1 / width, y1 / height], dtype=np.float32)
+    height, width = masks.shape[-2:]
+    cols, rows = masks.any(dim=-2), masks.any(dim=-1)  # (N, W), (N, H)
+
+    def first_last(occupied: torch.Tensor, full: int) -> tuple[torch.Tensor, torch.Tensor]:
+        index = torch.arange(occupied.shape[-1], device=occupied.device)
+        first = torch.where(occupied, index, full).amin(dim=-1)
+        last = torch.where(occupied, index, -1).amax(dim=-1)
+        empty = ~occupied.any(dim=-1)
+        return torch.where(empty, 0, first), torch.where(empty, full - 1, last)
+
+    x0, x1 = first_last(cols, width)
+    y0, y1 = first_last(rows, height)
+    scale = torch.tensor([width, height, width, height], dtype=torch.float64, device=masks.device)
+    return (torch.stack([x0, y0, x1, y1], dim=-1).double() / scale).float()

@@ -24,19 +24,23 @@ from ..heads import (
 )
 from ..io.files import sha256_file
 from ..network.config import AFFORDANCE_HEIGHT, AFFORDANCE_WIDTH, CONFIGS, MODEL_HEIGHT, MODEL_WIDTH
-from ..network.model import ImageContext, ThreeDOINet
-from .postprocess import box_from_mask, low_res_to_model_frame, resize_maps
+from ..network.model import ImageContext, QueryOutputs, ThreeDOINet
+from .postprocess import boxes_from_masks, low_res_to_model_frame, resize_maps, resize_tensor_maps
 from .preprocess import DEFAULT_LIMITS, InputLimits, image_to_input, points_to_model, validate_image, validate_points
 from .results import AxisPrediction, QueryResult
 from .runtime import Runtime, configure
+from .transfer import to_host
 
 SYNTHETIC_PREFIX = "synthetic:"
+# The decoders' outputs that `predict` reads besides the maps (`QueryOutputs`).
+HEAD_OUTPUTS = ("movable", "rigid", "articulation", "action", "axis")
 
 
 @dataclass(frozen=True)
 class StageTimes:
     """Wall seconds of the last `set_image` (encode: encoder + depth) and `predict` (decode: the
-    decoders and the maps into the model frame; postprocess: boxes, axes, input resolution)."""
+    decoders, on the network's device the maps at the model frame's and the input's resolution and
+    the boxes, and the copy to the host; postprocess: axes, affordance peaks, the results)."""
 
     encode: float = 0.0
     decode: float = 0.0
@@ -160,34 +164,37 @@ class Predictor:
         model_pts = points_to_model(pts, size)
         start = time.perf_counter()
         out = self.net.decode_queries(self._context, torch.from_numpy(model_pts).to(self.device, torch.float32))
-        model_logits = low_res_to_model_frame(out.mask_logits, (MODEL_HEIGHT, MODEL_WIDTH)).float().cpu().numpy()
-        affordance = low_res_to_model_frame(out.affordance_logits, (AFFORDANCE_HEIGHT, AFFORDANCE_WIDTH))
-        affordance = torch.sigmoid(affordance).float().cpu().numpy()
-        heads = {
-            name: getattr(out, name).float().cpu().numpy()
-            for name in ("movable", "rigid", "articulation", "action", "axis")
-        }
+        on_gpu = self.device.type == "cuda"
+        arrays = to_host(self._answer_maps(out, size), pack=on_gpu, pinned=on_gpu)
         decoded = time.perf_counter()
-        results = self._results(pts, model_pts, model_logits, affordance, heads)
+        results = self._results(pts, model_pts, arrays)
         self.timings = replace(
             self.timings, decode=decoded - start, postprocess=time.perf_counter() - decoded, queries=len(pts)
         )
         return results
 
-    def _results(
-        self,
-        pts: np.ndarray,
-        model_pts: np.ndarray,
-        model_logits: np.ndarray,
-        affordance: np.ndarray,
-        heads: dict[str, np.ndarray],
-    ) -> list[QueryResult]:
-        """Model-frame maps and head outputs -> one QueryResult per query, in the input's pixels."""
+    @staticmethod
+    def _answer_maps(out: QueryOutputs, size: tuple[int, int]) -> dict[str, torch.Tensor]:
+        """The decoders' outputs -> what `_results` reads, computed on their device: the masks in
+        the model frame, the mask logits at the input's `size`, the masks' normalised boxes, the
+        affordance probabilities and the heads' outputs, all float32 or bool."""
+        model_logits = low_res_to_model_frame(out.mask_logits, (MODEL_HEIGHT, MODEL_WIDTH))
+        affordance = low_res_to_model_frame(out.affordance_logits, (AFFORDANCE_HEIGHT, AFFORDANCE_WIDTH))
+        model_mask = model_logits > 0
+        maps = {
+            "model_mask": model_mask,
+            "mask_logits": resize_tensor_maps(model_logits, size),
+            "box_normalized": boxes_from_masks(model_mask),
+            "affordance": torch.sigmoid(affordance),
+        }
+        return maps | {name: getattr(out, name).float() for name in HEAD_OUTPUTS}
+
+    def _results(self, pts: np.ndarray, model_pts: np.ndarray, arrays: dict[str, np.ndarray]) -> list[QueryResult]:
+        """`_answer_maps` on the host -> one QueryResult per query, in the input's pixels."""
         size = self.image_size
-        model_masks = model_logits > 0
-        boxes_norm = np.stack([box_from_mask(m) for m in model_masks])
+        heads, affordance, input_logits = arrays, arrays["affordance"], arrays["mask_logits"]
+        model_masks, boxes_norm = arrays["model_mask"], arrays["box_normalized"]
         segments_norm = decode_axis_head(heads["axis"], box_centers(boxes_norm))
-        input_logits = resize_maps(model_logits, size)
         scale = np.array([size[1], size[0], size[1], size[0]], dtype=np.float64)
         results = []
         for i in range(len(pts)):
