@@ -63,11 +63,20 @@ def test_low_precision_encoder_agrees_with_fp32(tiny_checkpoint, tiny_predictor,
         assert np.isfinite(r.mask_logits).all() and np.isfinite(r.affordance).all()
 
 
-@pytest.mark.parametrize("precision", ["bf16", "fp16"])
-def test_fast_path_meets_its_fidelity_bounds_against_the_exact_path(tiny_checkpoint, tiny_predictor, photos, precision):
+NO_CUDA = pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device (scripts/cuda_check runs it)")
+
+
+@pytest.mark.parametrize(
+    "device, precision", [("cpu", "bf16"), ("cpu", "fp16"), pytest.param("cuda", "auto", marks=NO_CUDA)]
+)
+def test_fast_path_meets_its_fidelity_bounds_against_the_exact_path(
+    tiny_checkpoint, tiny_predictor, photos, device, precision
+):
     """The bounds of docs/design/fast-path.md, as `threedoi bench` checks them: every photo, 5
-    queries each (synthetic weights of the tiny model; the bench measures ViT-B)."""
-    fast = Predictor.from_checkpoint(tiny_checkpoint, precision=precision)
+    queries each (synthetic weights of the tiny model; the bench measures ViT-B), against the
+    exact path on the CPU."""
+    fast = Predictor.from_checkpoint(tiny_checkpoint, device=device, precision=precision)
+    assert fast.precision != "fp32"
     agreement = fidelity(tiny_predictor, fast, list(photos.values()), 5)
     assert agreement.queries == 5 * len(photos)
     assert agreement.within_bounds(), [check for check in agreement.checks() if not check[-1]]

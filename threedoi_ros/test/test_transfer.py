@@ -34,10 +34,19 @@ def test_packed_copy_gives_each_tensor_back_with_its_dtype_and_shape():
     for name, t in tensors.items():
         assert packed[name].dtype == single[name].dtype and packed[name].shape == tuple(t.shape), name
         np.testing.assert_array_equal(packed[name], single[name])
-    # One host buffer: the arrays lie side by side, each at a multiple of 64 bytes.
-    start = min(a.ctypes.data for a in packed.values())
-    span = max(a.ctypes.data + a.nbytes for a in packed.values()) - start
-    assert span <= sum(-(-a.nbytes // 64) * 64 for a in packed.values())
+    # One host buffer: the arrays with any bytes lie side by side, each at a multiple of 64 bytes.
+    filled = [a for a in packed.values() if a.size]
+    start = min(a.ctypes.data for a in filled)
+    span = max(a.ctypes.data + a.nbytes for a in filled) - start
+    assert span <= sum(-(-a.nbytes // 64) * 64 for a in filled)
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device (scripts/cuda_check runs this on a GPU)")
+def test_packed_copy_from_a_gpu_lands_in_page_locked_memory():
+    tensors = {name: t.cuda() for name, t in _tensors().items()}
+    packed = to_host(tensors, pack=True, pinned=True)
+    for name, t in _tensors().items():
+        np.testing.assert_array_equal(packed[name], t.numpy(), err_msg=name)
 
 
 def test_packed_arrays_are_fresh_per_call():

@@ -2,7 +2,7 @@
 // products (vdpbf16ps) instead of AMX tiles, for CPUs that have native bf16 dot products but no
 // AMX. Same layouts, online softmax and bias as the AMX kernel; only the products differ. Built by
 // setup.py into threedoi_ros/network/attention/csrc/_biased_attention_avx512*.so and loaded
-// (threedoi_ros/network/attention/kernels.py) only where torch reports AVX-512 and
+// (threedoi_ros/network/attention/cpu_kernels.py) only where torch reports AVX-512 and
 // `supported()` finds AVX512-BF16. Design notes: docs/design/amx-kernel.md.
 
 #include "biased_attention.h"
