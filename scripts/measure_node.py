@@ -2,15 +2,14 @@
 """Measure the interaction node over real DDS on this machine and print a table.
 
 1. Latency: image publish -> the last output of that frame, p50/p95 over --frames frames (ViT-B,
-   fp32 and the precision `auto` picks, where that is another), one frame at a time with 5 tracked
-   queries.
+   fp32 and the fastest precision the machine has), one frame at a time with 5 tracked queries.
 2. Load: a 30 Hz image stream for --seconds seconds: the node's CPU use, memory, and how many
    frames it answered and dropped.
 
 Needs the colcon install sourced (source install/setup.bash) or run from scripts/, which finds it.
 The node and the probe inherit the environment, so a Fast DDS profile exported beforehand
 (FASTDDS_DEFAULT_PROFILES_FILE=config/fastdds_v3.xml) applies to both; the table says which.
-Usage: .venv/bin/python scripts/measure_node.py [--checkpoint PATH] [--device cpu|cuda] [--frames 20] [--seconds 60]
+Usage: .venv/bin/python scripts/measure_node.py [--checkpoint PATH] [--frames 20] [--seconds 60]
 """
 
 from __future__ import annotations
@@ -41,7 +40,7 @@ from msg_adapters.image import array_to_image  # noqa: E402
 from nodes.launcher import NodeProcess, workspace_env  # noqa: E402
 from threedoi_ros.checkpoint import make_test_checkpoint  # noqa: E402
 from threedoi_ros.inference.benchmark import cpu_model, format_table  # noqa: E402
-from threedoi_ros.inference.runtime import resolve_device, resolve_precision  # noqa: E402
+from threedoi_ros.inference.runtime import cpu_has_amx_bf16  # noqa: E402
 from threedoi_ros.io.images import read_rgb  # noqa: E402
 
 RELIABLE = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
@@ -99,14 +98,11 @@ def _rss_mib(pid: int) -> float:
     return float("nan")
 
 
-def run_precision(
-    checkpoint: Path, device: str, precision: str, frames: int, seconds: float, rgb: np.ndarray
-) -> dict[str, object]:
+def run_precision(checkpoint: Path, precision: str, frames: int, seconds: float, rgb: np.ndarray) -> dict[str, object]:
     env = workspace_env(REPO / "install") | {"ROS_DOMAIN_ID": str(DOMAIN)}
     node = NodeProcess(
         {
             "checkpoint": str(checkpoint),
-            "device": device,
             "precision": precision,
             "image_reliability": "reliable",
             "tracking": True,
@@ -177,26 +173,23 @@ def main() -> int:
     parser.add_argument(
         "--checkpoint", help="ViT-B checkpoint (default: synthetic ViT-B weights in a temporary file; same cost)"
     )
-    parser.add_argument("--device", default="cpu", choices=("cpu", "cuda"), help="the node's device (default cpu)")
     parser.add_argument("--frames", type=int, default=20)
     parser.add_argument("--seconds", type=float, default=60.0)
     args = parser.parse_args()
     rgb = read_rgb(PHOTO)
-    fast, _ = resolve_precision("auto", resolve_device(args.device))
-    precisions = ["fp32"] + ([fast] if fast != "fp32" else [])
+    precisions = ["fp32"] + (["bf16"] if cpu_has_amx_bf16() else [])
     with tempfile.TemporaryDirectory() as tmp:
         checkpoint = (
             Path(args.checkpoint) if args.checkpoint else make_test_checkpoint(Path(tmp) / "synthetic_vit_b.pth")
         )
-        rows = [run_precision(checkpoint, args.device, p, args.frames, args.seconds, rgb) for p in precisions]
+        rows = [run_precision(checkpoint, p, args.frames, args.seconds, rgb) for p in precisions]
     profile = (
         os.environ.get("FASTDDS_DEFAULT_PROFILES_FILE")
         or os.environ.get("FASTRTPS_DEFAULT_PROFILES_FILE")
         or "none (Fast DDS defaults)"
     )
     print(
-        f"machine: {cpu_model()}, {os.cpu_count()} cores, device {args.device}; "
-        "image 1280x720 rgb8, 5 tracked queries, reliable QoS, "
+        f"machine: {cpu_model()}, {os.cpu_count()} cores; image 1280x720 rgb8, 5 tracked queries, reliable QoS, "
         f"one DDS domain on one host; Fast DDS profile: {profile}"
     )
     print(

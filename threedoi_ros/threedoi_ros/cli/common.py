@@ -36,5 +36,6 @@ def add_model_args(parser: argparse.ArgumentParser) -> None:
         "--precision",
         default="auto",
         choices=PRECISIONS,
-        help="auto (default): bf16 on AMX/CUDA, else fp32; fp32 is the exact path",
+        help="auto (default): bf16 where the CPU has native bf16 products that measure faster, or on CUDA; else fp32, "
+        "the exact path",
     )

@@ -84,8 +84,9 @@ class Predictor:
     ) -> Predictor:
         """Load the authors' checkpoint (or a bare state dict, or .safetensors) strictly.
 
-        precision: "auto" (default) runs the fast path where the hardware has it (bf16 on AMX or
-        CUDA), else fp32; "fp32" is the exact path. Raises CheckpointError (a ValueError) with a
+        precision: "auto" (default) runs the fast path where the hardware has it (bf16 where the
+        CPU's bf16 products are native and measure faster than fp32's, `runtime.resolve_precision`;
+        bf16 or fp16 on CUDA), else fp32; "fp32" is the exact path. Raises CheckpointError (a ValueError) with a
         one-line reason for any unusable file.
         """
         if config is not None and config not in CONFIGS:
