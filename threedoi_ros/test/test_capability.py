@@ -11,6 +11,7 @@ import sys
 import pytest
 import torch
 
+from threedoi_ros.inference.benchmark import low_precision_candidate
 from threedoi_ros.inference.capability import (
     BF16_MIN_SPEEDUP,
     CpuProbe,
@@ -69,6 +70,13 @@ def test_auto_picks_bf16_only_where_native_products_measure_faster(probe, precis
     assert "oneDNN cap" in probe.findings()
 
 
+def test_bench_compares_with_a_low_precision_path_only_where_its_products_are_native():
+    """Where `auto` picks the exact path, the bench times bf16 beside it on a CPU with a native unit
+    (measured too little faster to be picked), and nothing on an AVX2 CPU."""
+    cpu = torch.device("cpu")
+    assert low_precision_candidate(cpu, "AVX512-BF16") == "bf16" and low_precision_candidate(cpu, None) is None
+
+
 def test_auto_precision_follows_this_cpus_probe():
     probe = probe_cpu()
     assert resolve_precision("auto", torch.device("cpu")) == probe.pick()
@@ -89,7 +97,9 @@ def test_auto_picks_the_exact_path_with_the_instruction_set_capped_to_avx2():
         "p = probe_cpu()\n"
         "print(json.dumps([p.torch_isa, p.bf16_unit, p.bf16_gflops, resolve_precision('auto', torch.device('cpu'))]))\n"
     )
-    proc = subprocess.run([sys.executable, "-c", code], env=os.environ | AVX2_ONLY, capture_output=True, text=True, check=True)
+    proc = subprocess.run(
+        [sys.executable, "-c", code], env=os.environ | AVX2_ONLY, capture_output=True, text=True, check=True
+    )
     torch_isa, unit, measured, (precision, why) = json.loads(proc.stdout.strip().splitlines()[-1])
     assert torch_isa in ("AVX2", "DEFAULT") and unit is None and measured is None
     assert precision == "fp32" and "no native bf16" in why
