@@ -27,10 +27,15 @@ def test_kernels_are_built_and_loaded_where_the_cpu_has_their_units():
     if LOADED:
         assert f"attention: {LOADED[0].name} (windows and global blocks)" in described
     else:
-        assert "global blocks folded by quadrants (AMX kernel not " in described and "AVX-512-BF16 kernel not " in described
+        assert (
+            "global blocks folded by quadrants (AMX kernel not " in described
+            and "AVX-512-BF16 kernel not " in described
+        )
 
 
-def _inputs(batch: int, heads: int, dim: int, grid: tuple[int, int], queries: tuple[int, int], scale: float = 1.5, seed: int = 0):
+def _inputs(
+    batch: int, heads: int, dim: int, grid: tuple[int, int], queries: tuple[int, int], scale: float = 1.5, seed: int = 0
+):
     """bf16 q, k, v as views of one projection (token-major, as the encoder has them), q on the
     top-left `queries` of the key grid, and their bias factors."""
     torch.manual_seed(seed)
@@ -52,7 +57,13 @@ def _softmax_in_float64(q, k, v, rel_h, rel_w):
 @kernels
 @pytest.mark.parametrize(
     "batch, heads, dim, grid, queries",
-    [(1, 12, 64, (64, 64), (64, 64)), (4, 3, 64, (14, 14), (14, 14)), (2, 2, 64, (14, 14), (8, 14)), (2, 3, 32, (6, 10), (5, 3)), (1, 2, 96, (4, 4), (4, 4))],
+    [
+        (1, 12, 64, (64, 64), (64, 64)),
+        (4, 3, 64, (14, 14), (14, 14)),
+        (2, 2, 64, (14, 14), (8, 14)),
+        (2, 3, 32, (6, 10), (5, 3)),
+        (1, 2, 96, (4, 4), (4, 4)),
+    ],
     ids=["global ViT-B", "windows", "filled part of windows", "key steps and query blocks cut short", "head of 96"],
 )
 def test_kernel_equals_the_softmax_with_the_bias_written_out(kernel, batch, heads, dim, grid, queries):
@@ -88,7 +99,9 @@ def test_kernel_rescales_when_a_later_key_raises_the_maximum(kernel):
 
 @kernels
 @pytest.mark.parametrize(
-    "start, jump", [(0.0, 50.0), (0.0, 100.0), (-200.0, 0.0)], ids=["reference raised after the step", "step exponentiated again", "far below 0"]
+    "start, jump",
+    [(0.0, 50.0), (0.0, 100.0), (-200.0, 0.0)],
+    ids=["reference raised after the step", "step exponentiated again", "far below 0"],
 )
 def test_kernel_follows_logits_that_jump_at_every_step(kernel, start, jump):
     """Logits that rise by `jump` nats (72 or 144 in log2 units) from one step of 128 keys to the

@@ -104,14 +104,20 @@ def test_bench_times_both_paths_and_prints_their_agreement(tmp_path, tiny_checkp
     assert 0.5 < float(rows["mask IoU, mean"][0]) <= 1.0 and "peak RSS MiB (own process)" in rows
     assert "of the floor" in proc.stdout and "fast: cpu, bf16" in proc.stdout
     assert "probe: torch ISA " in proc.stdout and "auto picks: " in proc.stdout
-    floors = [line.split("|")[1].strip() for line in proc.stdout.split("floors: ")[1].splitlines() if line.startswith("| ")]
-    assert floors[1:] == ["fp32", "bf16"]
-    shares = [line.split("|")[1:-1] for line in proc.stdout.split("where the time goes")[1].split("floors: ")[0].splitlines() if line.startswith("| ")][1:]
-    assert [(c[0].strip(), c[1].strip()) for c in shares] == [("image encoding", "fp32"), ("5 queries", "fp32"), ("image encoding", "bf16"), ("5 queries", "bf16")]
+    assert _first_cells(proc.stdout.split("floors: ")[1])[1:] == ["fp32", "bf16"]
+    shares_text = proc.stdout.split("where the time goes")[1].split("floors: ")[0]
+    shares = [line.split("|")[1:-1] for line in shares_text.splitlines() if line.startswith("| ")][1:]
+    stages = [(c[0].strip(), c[1].strip()) for c in shares]
+    assert stages == [(stage, path) for path in ("fp32", "bf16") for stage in ("image encoding", "5 queries")]
     assert all(float(c[-1]) > 0 for c in shares)
 
     empty = run("bench", "--checkpoint", str(tiny_checkpoint), "--images", str(tmp_path / "nothing"))
     assert empty.returncode == 1 and "no .jpg/.png photos" in empty.stderr
+
+
+def _first_cells(text: str) -> list[str]:
+    """The first cell of every row of the Markdown tables in `text`, headers included."""
+    return [line.split("|")[1].strip() for line in text.splitlines() if line.startswith("| ")]
 
 
 @pytest.mark.slow
@@ -125,9 +131,9 @@ def test_bench_emulating_an_avx2_cpu_times_the_exact_path_against_every_floor(tm
     args = ["--images", str(photos), "--repeats", "1", "--points", "1", "--skip-memory", "--emulate", "avx2"]
     proc = run("bench", "--checkpoint", str(tiny_checkpoint), *args)
     assert proc.returncode == 0, proc.stderr
-    assert "instruction-set caps: ATEN_CPU_CAPABILITY=avx2 ONEDNN_MAX_CPU_ISA=AVX2 MKL_ENABLE_INSTRUCTIONS=AVX2" in proc.stdout
+    caps = "ATEN_CPU_CAPABILITY=avx2 ONEDNN_MAX_CPU_ISA=AVX2 MKL_ENABLE_INSTRUCTIONS=AVX2"
+    assert f"instruction-set caps: {caps}" in proc.stdout
     assert "probe: torch ISA AVX2" in proc.stdout and "auto picks: fp32 (no native bf16" in proc.stdout
     assert "no fast column: bf16 and fp16 products have no native unit here" in proc.stdout
     assert "best floor: fp32 products" in proc.stdout and "fast/exact" not in proc.stdout
-    floors = [line.split("|")[1].strip() for line in proc.stdout.split("floors: ")[1].splitlines() if line.startswith("| ")]
-    assert floors[1:] == ["fp32", "bf16", "fp16"]
+    assert _first_cells(proc.stdout.split("floors: ")[1])[1:] == ["fp32", "bf16", "fp16"]
