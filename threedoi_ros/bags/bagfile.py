@@ -18,15 +18,17 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from ament_index_python.packages import PackageNotFoundError, get_package_share_directory
 from rosbags.highlevel import AnyReader, AnyReaderError
 from rosbags.interfaces import Connection, Qos, QosDurability, QosHistory, QosLiveliness, QosReliability, QosTime
 from rosbags.rosbag2 import ReaderError, StoragePlugin, Writer, WriterError
-from rosbags.typesys import Stores, get_typestore
+from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 from rosbags.typesys.store import Typestore
 
 from .topics import QosSpec
 
 BAG_VERSION = 9  # rosbag2 metadata version of Jazzy
+OWN_MESSAGES = "threedoi_msgs"  # the interface package beside threedoi_ros (InteractionArray on ~/interactions)
 
 
 class BagError(ValueError):
@@ -35,8 +37,25 @@ class BagError(ValueError):
 
 @functools.cache
 def typestore() -> Typestore:
-    """Jazzy's message definitions: the schemas written into every bag."""
-    return get_typestore(Stores.ROS2_JAZZY)
+    """Jazzy's message definitions, plus threedoi_msgs' where that package is installed: the
+    schemas written into every bag."""
+    store = get_typestore(Stores.ROS2_JAZZY)
+    store.register(own_message_types())
+    return store
+
+
+def own_message_types() -> dict[str, Any]:
+    """threedoi_msgs' message definitions as rosbags types, read from the .msg files the package
+    installs (found through the ament index); empty where the package is not installed, so
+    bags without its types read and write as before."""
+    try:
+        share = Path(get_package_share_directory(OWN_MESSAGES))
+    except (PackageNotFoundError, OSError):  # not installed, or no ament index at all (AMENT_PREFIX_PATH unset)
+        return {}
+    types: dict[str, Any] = {}
+    for path in sorted((share / "msg").glob("*.msg")):
+        types.update(get_types_from_msg(path.read_text(encoding="utf-8"), f"{OWN_MESSAGES}/msg/{path.stem}"))
+    return types
 
 
 def message_class(msgtype: str) -> type:
@@ -71,7 +90,9 @@ class BagWriter:
         self.counts: dict[str, int] = {}
 
     def add_topic(self, topic: str, msgtype: str, qos: Sequence[Qos]) -> None:
-        self._connections[topic] = self._writer.add_connection(topic, msgtype, typestore=typestore(), offered_qos_profiles=list(qos))
+        self._connections[topic] = self._writer.add_connection(
+            topic, msgtype, typestore=typestore(), offered_qos_profiles=list(qos)
+        )
         self.counts[topic] = 0
 
     def write(self, topic: str, log_time_ns: int, message: Any) -> None:
@@ -142,8 +163,11 @@ class BagMessage:
     data: bytes  # CDR
 
 
-# What rosbags (and the storage below it) raise for a damaged file.
-_READ_ERRORS = (AnyReaderError, ReaderError, OSError, ValueError, KeyError, IndexError, struct.error, EOFError)
+# What rosbags (and the storage below it) raise for a damaged file; TypeError: its MCAP reader's
+# ord() of an empty read where a file ends right after the magic.
+_READ_ERRORS = (
+    AnyReaderError, ReaderError, OSError, ValueError, KeyError, IndexError, TypeError, struct.error, EOFError,
+)  # fmt: skip
 
 
 class BagReader:
@@ -155,7 +179,10 @@ class BagReader:
         self.topics: dict[str, TopicInfo] = {}
         for conn in reader.connections:
             if conn.topic in self.topics:
-                raise BagError(f"{path}: topic {conn.topic} is listed twice (several types or QoS); the harness needs one connection per topic")
+                raise BagError(
+                    f"{path}: topic {conn.topic} is listed twice (several types or QoS); the harness needs one "
+                    "connection per topic"
+                )
             self.topics[conn.topic] = TopicInfo(conn.msgtype, conn.msgcount, tuple(conn.ext.offered_qos_profiles))
 
     def messages(self, topics: Iterable[str] | None = None) -> Iterator[BagMessage]:
@@ -167,13 +194,18 @@ class BagReader:
             for conn, log_time, data in self._reader.messages(connections=connections):
                 yield BagMessage(conn.topic, conn.msgtype, log_time, bytes(data))
         except _READ_ERRORS as exc:
-            raise BagError(f"{self.path}: cannot read its messages, the bag is truncated or corrupt ({_reason(exc)})") from None
+            raise BagError(
+                f"{self.path}: cannot read its messages, the bag is truncated or corrupt ({_reason(exc)})"
+            ) from None
 
     def decode(self, message: BagMessage) -> Any:
         try:
             return self._reader.deserialize(message.data, message.msgtype)
         except _READ_ERRORS as exc:
-            raise BagError(f"{self.path}: a {message.msgtype} message on {message.topic} at {message.log_time_ns} ns cannot be decoded ({_reason(exc)})") from None
+            raise BagError(
+                f"{self.path}: a {message.msgtype} message on {message.topic} at {message.log_time_ns} ns cannot be "
+                f"decoded ({_reason(exc)})"
+            ) from None
 
 
 def _reason(exc: BaseException) -> str:

@@ -34,7 +34,10 @@ def executable_path(env: Mapping[str, str] | None = None, name: str = EXECUTABLE
             if not path.is_file():
                 raise FileNotFoundError(f"{path} does not exist: rebuild the package with colcon")
             return path
-    raise FileNotFoundError(f"package {PACKAGE} is not in the ament index (AMENT_PREFIX_PATH): build it with colcon and source install/setup.bash")
+    raise FileNotFoundError(
+        f"package {PACKAGE} is not in the ament index (AMENT_PREFIX_PATH): build it with colcon and source "
+        "install/setup.bash"
+    )
 
 
 def workspace_env(install: str | os.PathLike) -> dict[str, str]:
@@ -46,7 +49,9 @@ def workspace_env(install: str | os.PathLike) -> dict[str, str]:
     return dict(item.split("=", 1) for item in out.decode().split("\0") if "=" in item)
 
 
-def ros_arguments(parameters: Mapping[str, object], remappings: Mapping[str, str] | None = None, params_file: str | None = None) -> list[str]:
+def ros_arguments(
+    parameters: Mapping[str, object], remappings: Mapping[str, str] | None = None, params_file: str | None = None
+) -> list[str]:
     args = ["--ros-args"]
     if params_file:
         args += ["--params-file", params_file]
@@ -69,10 +74,24 @@ def _end_with_parent() -> None:
 class NodeProcess:
     """The node in a child process; its output is kept (the last lines) for error reports."""
 
-    def __init__(self, parameters: Mapping[str, object], remappings: Mapping[str, str] | None = None, env: Mapping[str, str] | None = None, params_file: str | None = None) -> None:
+    def __init__(
+        self,
+        parameters: Mapping[str, object],
+        remappings: Mapping[str, str] | None = None,
+        env: Mapping[str, str] | None = None,
+        params_file: str | None = None,
+    ) -> None:
         env = dict(env if env is not None else os.environ)
         cmd = [str(executable_path(env)), *ros_arguments(parameters, remappings, params_file)]
-        self.process = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, bufsize=1, preexec_fn=_end_with_parent)
+        self.process = subprocess.Popen(
+            cmd,
+            env=env,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+            bufsize=1,
+            preexec_fn=_end_with_parent,
+        )
         self._lines: deque[str] = deque(maxlen=2000)
         self._reader = threading.Thread(target=self._read, daemon=True)
         self._reader.start()
@@ -97,14 +116,27 @@ class NodeProcess:
         return code
 
     def stop(self, timeout: float = 20.0) -> int:
-        """SIGINT (a clean rclpy shutdown), then SIGKILL if it does not end in time."""
-        if self.running():
-            self.process.send_signal(2)
-            try:
-                return self.wait(timeout)
-            except subprocess.TimeoutExpired:
-                self.process.kill()
-        return self.wait(timeout)
+        """SIGINT (a clean rclpy shutdown), then SIGKILL if it does not end in time; returns once
+        the node has ended and been reaped, with its exit status.
+
+        A SIGINT or SIGTERM to this process while it stops the node (say a SIGTERM whose handler
+        raises SystemExit, arriving just after rclpy's own handler ended a spin) must not cut the
+        wait short and leave the node running or unreaped: on the main thread both are blocked
+        until the node is gone, and delivered then.
+        """
+        on_main = threading.current_thread() is threading.main_thread()
+        previous = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT, signal.SIGTERM}) if on_main else None
+        try:
+            if self.running():
+                self.process.send_signal(signal.SIGINT)
+                try:
+                    return self.wait(timeout)
+                except subprocess.TimeoutExpired:
+                    self.process.kill()
+            return self.wait(timeout)
+        finally:
+            if previous is not None:
+                signal.pthread_sigmask(signal.SIG_SETMASK, previous)
 
     def wait_for_output(self, text: str, timeout: float) -> bool:
         deadline = time.monotonic() + timeout
