@@ -9,7 +9,7 @@
     # 'synthetic:tiny' / 'synthetic:vit_b' name synthetic test weights (meaningless answers).
     checkpoint: "~/.cache/threedoi_ros/checkpoint_20230515.pth"
     device: cpu              # cpu, cuda, auto
-    precision: auto          # auto (bf16 on AMX/CUDA, else fp32), fp32 (exact), bf16, fp16
+    precision: auto          # auto (bf16 where native and faster, bf16/fp16 on CUDA, else fp32), fp32 (exact), bf16, fp16
     threads: 0               # CPU inference threads; 0 = one per physical core
     autostart: true          # false: wait for lifecycle transitions (configure, activate)
 

@@ -87,7 +87,8 @@ SPECS: tuple[Spec, ...] = (
     Spec(
         "precision",
         "auto",
-        "auto: bf16 on AMX or CUDA (fast path), else fp32; fp32 is the exact path",
+        "auto: bf16 (fast path) where the CPU has a native bf16 unit that measures faster, bf16/fp16 on CUDA, "
+        "else fp32; fp32 is the exact path",
         choices=("auto", "fp32", "bf16", "fp16"),
     ),
     Spec("threads", 0, "CPU threads for inference; 0: one per physical core", range=(0, 256)),

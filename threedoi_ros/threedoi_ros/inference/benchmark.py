@@ -119,6 +119,30 @@ class Fidelity:
     axis_ea_mean: float
     depth_relative_error: float  # mean over images of |fast - exact|_1 / |exact|_1 (raw depth)
 
+    def checks(self) -> list[tuple[str, str, str, bool]]:
+        """(figure, value, bound, met) for each fidelity bound of the fast path
+        (docs/design/fast-path.md#fidelity-bounds)."""
+        rows = [
+            ("mask IoU, mean", f"{self.mask_iou_mean:.4f}", ">= 0.98", self.mask_iou_mean >= 0.98),
+            ("mask IoU, min", f"{self.mask_iou_min:.4f}", ">= 0.95", self.mask_iou_min >= 0.95),
+        ]
+        rows += [
+            (f"same {head} class", f"{100 * v:.1f}%", ">= 98%", v >= 0.98) for head, v in self.argmax_agreement.items()
+        ]
+        return rows + [
+            ("affordance SIM, mean", f"{self.affordance_sim_mean:.4f}", ">= 0.95", self.affordance_sim_mean >= 0.95),
+            ("axis EA-score, mean", f"{self.axis_ea_mean:.4f}", ">= 0.95", self.axis_ea_mean >= 0.95),
+            (
+                "depth relative error",
+                f"{100 * self.depth_relative_error:.2f}%",
+                "<= 2%",
+                self.depth_relative_error <= 0.02,
+            ),
+        ]
+
+    def within_bounds(self) -> bool:
+        return all(met for *_, met in self.checks())
+
 
 def compare(exact: Sequence[QueryResult], fast: Sequence[QueryResult]) -> dict[str, np.ndarray]:
     """Per-query agreement figures of two answers to the same queries."""
@@ -183,34 +207,62 @@ def encoder_flops(predictor: Predictor, rgb: np.ndarray) -> float:
     return float(counter.get_total_flops())
 
 
-def bf16_gemm_rate(
-    shapes: Sequence[tuple[int, int, int]] = (
-        (4096, 768, 2304),
-        (4096, 768, 768),
-        (4096, 768, 3072),
-        (4096, 3072, 768),
-    ),
+# The encoder's linear layers as (tokens, in, out): the shapes whose rate sets its floor.
+ENCODER_SHAPES = ((4096, 768, 2304), (4096, 768, 768), (4096, 768, 3072), (4096, 3072, 768))
+
+# What `threedoi bench --emulate` sets before torch is imported, to cap this CPU to another class.
+EMULATIONS = {"avx2": {"ATEN_CPU_CAPABILITY": "avx2", "ONEDNN_MAX_CPU_ISA": "AVX2", "MKL_ENABLE_INSTRUCTIONS": "AVX2"}}
+# Variables that cap the instruction set torch, oneDNN or MKL use (reported by the bench).
+ISA_VARIABLES = ("ATEN_CPU_CAPABILITY", "ONEDNN_MAX_CPU_ISA", "DNNL_MAX_CPU_ISA", "MKL_ENABLE_INSTRUCTIONS")
+
+
+def gemm_rate(
+    dtype: torch.dtype,
+    device: torch.device,
+    shapes: Sequence[tuple[int, int, int]] = ENCODER_SHAPES,
     repeats: int = 10,
 ) -> float:
-    """GFLOP/s of bf16 matrix products of the encoder's (tokens, in, out) shapes, measured now.
+    """GFLOP/s of matrix products of `shapes` = (tokens, in, out) in `dtype` on `device`, now.
 
     The fastest of the repeats: a floor is what the hardware reaches, and on a shared VM the
     median moved by a third between runs."""
     total_flop, total_s = 0.0, 0.0
+
+    def product() -> None:
+        torch.nn.functional.linear(a, w)
+        if device.type == "cuda":
+            torch.cuda.synchronize(device)
+
     with torch.inference_mode():
         for m, k, n in shapes:
-            a = torch.randn(m, k).bfloat16()
-            w = torch.randn(n, k).bfloat16()
-            torch.nn.functional.linear(a, w)
-            total_s += min(seconds(lambda: torch.nn.functional.linear(a, w)) for _ in range(repeats))
+            a = torch.randn(m, k, device=device).to(dtype)
+            w = torch.randn(n, k, device=device).to(dtype)
+            product()
+            total_s += min(seconds(product) for _ in range(repeats))
             total_flop += 2.0 * m * k * n
     return total_flop / total_s / 1e9
+
+
+def low_precision_candidate(device: torch.device, bf16_unit: str | None) -> str | None:
+    """The low-precision path to time beside the exact one where `auto` picks the exact one: on
+    CUDA what `auto` would pick there; on a CPU with a native bf16 unit (`bf16_unit`, which
+    measured too little faster than float32 to be picked), bf16; on any other CPU none: bf16 and
+    fp16 products run in reference code there, minutes per encoding."""
+    if device.type == "cuda":
+        return "bf16" if torch.cuda.is_bf16_supported() else "fp16"
+    return "bf16" if bf16_unit is not None else None
+
+
+def isa_caps() -> str:
+    """The instruction-set caps set in this process's environment, or 'none'."""
+    return " ".join(f"{name}={os.environ[name]}" for name in ISA_VARIABLES if name in os.environ) or "none"
 
 
 # Where a stage's time goes, by the profiler's name for each kernel (self time, calling thread).
 ATTENTION_KERNELS = frozenset(
     {
-        "threedoi::biased_attention",  # the package's AMX kernel (network/attention/amx.py)
+        "threedoi::biased_attention",  # the package's kernels (network/attention/cpu_kernels.py)
+        "threedoi_avx512::biased_attention",
         "aten::_scaled_dot_product_flash_attention_for_cpu",
         "aten::_scaled_dot_product_flash_attention",
         "aten::_scaled_dot_product_efficient_attention",
