@@ -18,7 +18,8 @@
 Run after scripts/setup (it builds install/). The node and the probe inherit the environment, so a
 Fast DDS profile exported beforehand (FASTRTPS_DEFAULT_PROFILES_FILE=threedoi_ros/config/fastdds_v2.xml
 for Jazzy) applies to both; the table says which.
-Usage: .venv/bin/python scripts/measure_node.py [--checkpoint synthetic:vit_b] [--frames 10] [--seconds 0]
+Usage: .venv/bin/python scripts/measure_node.py [--device cpu] [--checkpoint synthetic:vit_b] [--frames 10]
+       [--seconds 0]
 """
 
 from __future__ import annotations
@@ -144,6 +145,7 @@ def timed_predict(predictor: Predictor, rgb: np.ndarray) -> float:
 def measure_node(
     predictor: Predictor,
     checkpoint: str,
+    device: str,
     precision: str,
     frames: int,
     rgb: np.ndarray,
@@ -157,6 +159,7 @@ def measure_node(
     node = NodeProcess(
         {
             "checkpoint": checkpoint,
+            "device": device,
             "precision": precision,
             "image_reliability": "reliable",
             "tracking": True,
@@ -239,6 +242,7 @@ def main() -> int:
     parser.add_argument(
         "--precision", default="auto", help="the node's precision parameter, used for predict too (default auto)"
     )
+    parser.add_argument("--device", default="cpu", help="the node's device parameter (cpu, cuda), used for predict too")
     parser.add_argument("--frames", type=int, default=10)
     parser.add_argument(
         "--seconds",
@@ -250,14 +254,22 @@ def main() -> int:
     rgb = read_rgb(PHOTO)
     everything = output_types()
     few = {k: everything[k] for k in ("interactions", "markers")}
-    predictor = Predictor.open(args.checkpoint, precision=args.precision)
+    predictor = Predictor.open(args.checkpoint, device=args.device, precision=args.precision)
     timed_predict(predictor, rgb)  # warm up
     few_row, few_predict = measure_node(
-        predictor, args.checkpoint, args.precision, args.frames, rgb, "~/interactions + ~/markers subscribed", few
+        predictor,
+        args.checkpoint,
+        args.device,
+        args.precision,
+        args.frames,
+        rgb,
+        "~/interactions + ~/markers subscribed",
+        few,
     )
     all_row, all_predict = measure_node(
         predictor,
         args.checkpoint,
+        args.device,
         args.precision,
         args.frames,
         rgb,
