@@ -1,9 +1,11 @@
-"""Faults in the middle of work (issue 24): a node killed during `bag eval`, `bag pack` killed or
-out of disk, a replayed clock whose stamps jump backwards, a subscriber that vanishes while a large
-image is in flight. Each leaves nothing corrupt under a final name and a clear reason."""
+"""Faults in the middle of work (issue 24): a node killed during `bag eval`, `bag pack` and
+`threedoi train` killed or out of disk, a replayed clock whose stamps jump backwards, a subscriber
+that vanishes while a large image is in flight. Each leaves nothing corrupt under a final name
+and a clear reason."""
 
 from __future__ import annotations
 
+import csv
 import json
 import os
 import resource
@@ -15,6 +17,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
+import yaml
 from builtin_interfaces.msg import Time
 from geometry_msgs.msg import Point, PointStamped
 from rosgraph_msgs.msg import Clock
@@ -44,6 +48,7 @@ from ros_helpers import (
     seen_frames,
     wait_ready,
 )
+from training_data import DATASET, ONE_DOOR, write_tiny_dataset
 
 pytestmark = pytest.mark.ros
 
@@ -231,3 +236,55 @@ node.create_subscription(Image, sys.argv[1], lambda m: None, reliable)
 print("subscribed", flush=True)
 rclpy.spin(node)
 """
+
+
+def _train_args(root: Path, out: Path, *extra: str) -> list[str]:
+    return ["train", str(root), "--dataset", DATASET, "--init", "synthetic:tiny", "--out", str(out),
+            "--mode", "heads", "--batch-size", "1", "--epochs", "3", *extra]  # fmt: skip
+
+
+def _whole_run_files(out: Path) -> list[str]:
+    """The files under their final names in a run folder, each readable whole."""
+    names = []
+    for path in sorted(p for p in out.iterdir() if not p.name.startswith(".")):
+        if path.suffix == ".pth":
+            assert set(torch.load(path, weights_only=True)) >= {"model", "epoch"}, path
+        elif path.suffix == ".csv":
+            assert list(csv.DictReader(path.open(newline=""))), path
+        elif path.suffix == ".yaml":
+            assert yaml.safe_load(path.read_text()), path
+        names.append(path.name)
+    return names
+
+
+def test_threedoi_train_killed_at_any_point_leaves_only_whole_files_and_resumes(tmp_path):
+    root = write_tiny_dataset(tmp_path / "data", entries=ONE_DOOR)
+    env = install_env()
+    for i, delay in enumerate((2.0, 5.0, 9.0)):
+        out = tmp_path / f"run{i}"
+        proc = _threedoi(_train_args(root, out), env)
+        time.sleep(delay)
+        proc.kill()
+        proc.communicate(timeout=60)
+        if out.exists():
+            _whole_run_files(out)
+    resumed = _threedoi(_train_args(root, out, *(["--resume"] if (out / "last.pth").exists() else [])), env)
+    _, stderr = resumed.communicate(timeout=600)
+    assert resumed.returncode == 0, stderr
+    assert {"last.pth", "best.pth", "metrics.csv", "config.yaml"} <= set(_whole_run_files(out))
+
+
+def test_threedoi_train_on_a_full_disk_fails_in_one_line_and_a_rerun_succeeds(tmp_path):
+    root = write_tiny_dataset(tmp_path / "data", entries=ONE_DOOR)
+    out = tmp_path / "run"
+    proc = _threedoi(_train_args(root, out), install_env(), preexec_fn=_file_size_cap(64 * 1024))
+    _, stderr = proc.communicate(timeout=600)
+    assert proc.returncode == 1, stderr
+    (line,) = stderr.strip().splitlines()
+    assert line.startswith("threedoi train: error: ") and "File too large" in line, line
+    assert "last.pth" not in _whole_run_files(out) if out.exists() else True
+    assert not [p.name for p in out.glob(".*")] if out.exists() else True, "temporary files left behind"
+    rerun = _threedoi(_train_args(root, out), install_env())
+    _, stderr = rerun.communicate(timeout=600)
+    assert rerun.returncode == 0, stderr
+    assert "last.pth" in _whole_run_files(out)

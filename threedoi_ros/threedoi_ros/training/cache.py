@@ -69,8 +69,14 @@ class TensorCache:
             return None
 
     def put(self, key: str, tensor: torch.Tensor) -> None:
-        with atomic_path(self.path(key)) as tmp:
-            save_file({"tensor": tensor.detach().cpu().contiguous()}, str(tmp))
+        """Store `tensor` under `key` atomically; OSError naming the file if it cannot be written
+        (a full disk: safetensors reports it as its own error type)."""
+        dest = self.path(key)
+        try:
+            with atomic_path(dest) as tmp:
+                save_file({"tensor": tensor.detach().cpu().contiguous()}, str(tmp))
+        except SafetensorError as exc:
+            raise OSError(f"{dest}: cannot write the cache ({' '.join(str(exc).split())})") from None
 
     def get_or_compute(self, key: str, compute: Callable[[], torch.Tensor]) -> torch.Tensor:
         cached = self.get(key)
