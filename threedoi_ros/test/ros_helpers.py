@@ -22,6 +22,8 @@ from rclpy.qos import QoSProfile, ReliabilityPolicy
 from std_msgs.msg import Header
 
 from bags.graph import Harness
+from nodes import parameters
+from nodes.interaction_node import DEPENDENT_OUTPUTS
 from nodes.launcher import NodeProcess, workspace_env
 
 WORKSPACE = Path(__file__).resolve().parents[2]  # the repository root, where scripts/setup builds install/
@@ -110,8 +112,10 @@ def diagnostic(client: Client, key: str) -> int:
 
 
 def subscribed_outputs(client: Client) -> set[str]:
-    """The node's outputs the test subscribed to, by output name (~/overlay/compressed -> overlay_compressed)."""
-    return {topic[len(OUT) :].replace("/", "_") for topic in client.received if topic.startswith(OUT)}
+    """The node's outputs the test subscribed to, by output name (~/overlay/compressed ->
+    overlay_compressed, ~/depth/image -> depth), as its diagnostics list them."""
+    names = {parameters.output_topic(n)[2:]: n for n in (*parameters.OUTPUTS, *DEPENDENT_OUTPUTS["depth"])}
+    return {names[topic[len(OUT) :]] for topic in client.received if topic.startswith(OUT)}
 
 
 def wait_ready(node: NodeProcess, client: Client, publisher, timeout: float = 60.0) -> None:
