@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import subprocess
 import sys
 from pathlib import Path
 
@@ -65,3 +66,11 @@ def subnormal_floats() -> None:
     import torch
 
     torch.set_flush_denormal(False)
+
+
+def predict_with_checkpoint(checkpoint: Path, out: Path) -> subprocess.CompletedProcess:
+    """`threedoi predict` of the first photo at one point with `checkpoint`, its output captured."""
+    command = [sys.executable, "-m", "threedoi_ros.cli", "predict", str(PHOTOS[0]), "--point", "10,10"]
+    return subprocess.run(
+        [*command, "--checkpoint", str(checkpoint), "--out", str(out)], capture_output=True, text=True
+    )

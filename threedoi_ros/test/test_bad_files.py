@@ -7,8 +7,6 @@ from __future__ import annotations
 import io
 import pickle
 import shutil
-import subprocess
-import sys
 import zipfile
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -26,7 +24,7 @@ from threedoi_ros.dataset.layout import annotation_path, load_split
 from threedoi_ros.io.images import ImageFileError, read_depth_file, read_rgb
 
 from bag_helpers import demo_root
-from conftest import PHOTOS
+from conftest import PHOTOS, predict_with_checkpoint
 
 
 def _torch_bytes(obj: object) -> bytes:
@@ -89,23 +87,7 @@ def test_bad_checkpoints_are_refused_in_one_line_naming_the_file(tmp_path):
 def test_a_text_file_given_as_checkpoint_is_one_line_on_the_command_line(tmp_path):
     notes = tmp_path / "notes.pth"
     notes.write_text("hello world")
-    done = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "threedoi_ros.cli",
-            "predict",
-            str(PHOTOS[0]),
-            "--point",
-            "10,10",
-            "--checkpoint",
-            str(notes),
-            "--out",
-            str(tmp_path / "out"),
-        ],
-        capture_output=True,
-        text=True,
-    )
+    done = predict_with_checkpoint(notes, tmp_path / "out")
     assert done.returncode == 1
     (line,) = done.stderr.strip().splitlines()
     assert (

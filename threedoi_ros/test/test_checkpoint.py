@@ -3,8 +3,6 @@
 from __future__ import annotations
 
 import pickle
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
@@ -15,7 +13,7 @@ from threedoi_ros.checkpoint import load_network, make_test_checkpoint, read_sta
 from threedoi_ros.io.files import sha256_file
 from threedoi_ros.network.config import TINY
 
-from conftest import PHOTOS
+from conftest import PHOTOS, predict_with_checkpoint
 
 
 def _tiny_state(tiny_checkpoint: Path) -> dict[str, torch.Tensor]:
@@ -189,23 +187,7 @@ def test_predictor_from_checkpoint_raises_value_error(tmp_path):
 def test_cli_reports_bad_checkpoint_in_one_line(tmp_path):
     bad = tmp_path / "bad.pth"
     bad.write_bytes(b"\x80\x04garbage")
-    proc = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "threedoi_ros.cli",
-            "predict",
-            str(PHOTOS[0]),
-            "--point",
-            "10,10",
-            "--checkpoint",
-            str(bad),
-            "--out",
-            str(tmp_path / "o"),
-        ],
-        capture_output=True,
-        text=True,
-    )
+    proc = predict_with_checkpoint(bad, tmp_path / "o")
     assert proc.returncode == 1
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1 and str(bad) in lines[0] and "Traceback" not in proc.stderr
