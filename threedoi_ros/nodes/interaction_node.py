@@ -37,6 +37,7 @@ from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import Point, PointStamped, PolygonStamped
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
+from rclpy.impl.implementation_singleton import rclpy_implementation
 from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
 from sensor_msgs.msg import CameraInfo, CompressedImage, Image
 from std_msgs.msg import String
@@ -625,6 +626,11 @@ def main(args: list[str] | None = None) -> int:
         executor.spin()
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
+    except rclpy_implementation.RCLError:
+        # rclpy's signal handler shuts the context down from another thread, so the executor can be
+        # building a wait set at that moment (ros2/rclpy#402, ros2/ros2cli#854): a signal, not a fault.
+        if node.context.ok():
+            raise
     finally:
         rclpy.try_shutdown()  # wakes a service call waiting for its answer
         ended = node.stop_worker(timeout=SHUTDOWN_WAIT_S)
