@@ -248,7 +248,7 @@ def test_a_frame_the_node_does_not_answer_is_a_miss_not_a_hang(whirl, tmp_path):
 
     bag = rewrite_bag(whirl, tmp_path / "bag", wrong_camera)
     started = time.monotonic()
-    done = threedoi(eval_args(bag, tmp_path / "out", "--timeout", "30"), domain_env())  # the answered frame within it
+    done = threedoi(eval_args(bag, tmp_path / "out", "--timeout", "15"), domain_env())  # the answered frame within it
     assert time.monotonic() - started < 600  # ends: the node's silence on one frame is waited out, not forever
     assert done.returncode == 1
     (line,) = done.stderr.strip().splitlines()

@@ -128,6 +128,7 @@ def test_bench_times_both_paths_and_prints_their_agreement(tmp_path, tiny_checkp
         "1",
         "--points",
         "3",
+        "--skip-memory",  # its two child processes: test_peak_memory_is_measured_in_a_fresh_process
     )
     assert proc.returncode == 0, proc.stderr
     rows = {
@@ -137,7 +138,7 @@ def test_bench_times_both_paths_and_prints_their_agreement(tmp_path, tiny_checkp
     }
     exact_s, fast_s, ratio = (float(v) for v in rows["image encoding (set_image)"][:3])
     assert exact_s > 0 and fast_s > 0 and ratio == pytest.approx(fast_s / exact_s, abs=0.01)
-    assert 0.5 < float(rows["mask IoU, mean"][0]) <= 1.0 and "peak RSS MiB (own process)" in rows
+    assert 0.5 < float(rows["mask IoU, mean"][0]) <= 1.0 and "peak RSS MiB (own process)" not in rows
     assert "of the floor" in proc.stdout and "fast: cpu, bf16" in proc.stdout
     assert "probe: torch ISA " in proc.stdout and "auto picks: " in proc.stdout
     assert _first_cells(proc.stdout.split("floors: ")[1])[1:] == ["fp32", "bf16"]
@@ -149,6 +150,17 @@ def test_bench_times_both_paths_and_prints_their_agreement(tmp_path, tiny_checkp
 
     empty = run("bench", "--checkpoint", str(tiny_checkpoint), "--images", str(tmp_path / "nothing"))
     assert empty.returncode == 1 and "no .jpg/.png photos" in empty.stderr
+
+
+def test_peak_memory_is_measured_in_a_fresh_process(tiny_checkpoint, tiny_predictor):
+    """The bench's memory row: a child that loads one path, encodes and answers 15 queries. Its peak
+    holds torch, the model's weights and one encoding's input, in MiB (not KiB or bytes)."""
+    from threedoi_ros.inference.benchmark import peak_memory_of_path
+
+    mib = peak_memory_of_path(tiny_checkpoint, "fp32", PHOTO, "cpu")
+    weights = sum(p.numel() * p.element_size() for p in tiny_predictor.net.parameters()) / 2**20
+    image_input = 3 * 1024 * 1024 * 4 / 2**20
+    assert max(200.0, weights + image_input) < mib < 4096
 
 
 def _first_cells(text: str) -> list[str]:

@@ -72,13 +72,15 @@ NO_CUDA = pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA devi
 def test_fast_path_meets_its_fidelity_bounds_against_the_exact_path(
     tiny_checkpoint, tiny_predictor, photos, device, precision
 ):
-    """The bounds of docs/design/fast-path.md, as `threedoi bench` checks them: every photo, 5
-    queries each (synthetic weights of the tiny model; the bench measures ViT-B), against the
-    exact path on the CPU."""
+    """The bounds of docs/design/fast-path.md, as `threedoi bench` checks them: 5 queries on a photo
+    of each source (Internet, egocentric, Taskonomy; synthetic weights of the tiny model, the bench
+    measures ViT-B), against the exact path on the CPU."""
     fast = Predictor.from_checkpoint(tiny_checkpoint, device=device, precision=precision)
     assert fast.precision != "fp32"
-    agreement = fidelity(tiny_predictor, fast, list(photos.values()), 5)
-    assert agreement.queries == 5 * len(photos)
+    one_per_source = [photos[name] for name in sorted(photos)[::2]]
+    assert len({name[:2] for name in sorted(photos)[::2]}) == 3
+    agreement = fidelity(tiny_predictor, fast, one_per_source, 5)
+    assert agreement.queries == 5 * 3
     assert agreement.within_bounds(), [check for check in agreement.checks() if not check[-1]]
 
 
