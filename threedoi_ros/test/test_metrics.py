@@ -5,6 +5,7 @@ compute them) on random data."""
 from __future__ import annotations
 
 import math
+import warnings
 
 import numpy as np
 import pytest
@@ -226,6 +227,17 @@ def test_depth_prediction_is_resized_to_the_ground_truth():
     result = metrics.depth_alignment(pred, gt)
     assert result.pixels == 384 * 512
     assert result.scale == pytest.approx(2.5, rel=1e-3) and result.shift == pytest.approx(1.0, rel=1e-3)
+
+
+def test_a_constant_depth_prediction_is_scored_without_a_warning():
+    """An untrained model's depth saturates at the clamp: numpy's least-squares fit of a constant, as
+    the authors' np.polyfit gives it, and no RankWarning on the user's console."""
+    gt = np.linspace(1.0, 3.0, 64 * 64, dtype=np.float32).reshape(64, 64)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        result = metrics.depth_alignment(np.full((64, 64), 5.0, dtype=np.float32), gt)
+    assert result.scale * 1.0 + result.shift == pytest.approx(gt.mean(), rel=1e-4)
+    assert 0 < result.within[0] < 1
 
 
 def test_depth_without_usable_ground_truth_is_none():

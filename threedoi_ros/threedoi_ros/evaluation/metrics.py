@@ -8,6 +8,7 @@ batches of N instances in the 768x1024 model frame, coordinates normalised by (1
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
 
 import numpy as np
@@ -157,7 +158,9 @@ def depth_alignment(pred_depth: np.ndarray, gt_depth: np.ndarray) -> DepthScore 
     valid = gt > 0
     if fit.sum() < 2 or not valid.any():
         return None
-    scale, shift = np.polyfit(pred[fit], gt[fit], deg=1)
+    with warnings.catch_warnings():  # a constant prediction (an untrained model): the least-squares fit, silently
+        warnings.simplefilter("ignore", np.exceptions.RankWarning)
+        scale, shift = np.polyfit(pred[fit], gt[fit], deg=1)
     metric = (scale * pred + shift)[valid]
     g = gt[valid]
     with np.errstate(divide="ignore", invalid="ignore"):
