@@ -39,6 +39,11 @@ def _point(p: np.ndarray) -> Point:
     return Point(x=float(p[0]), y=float(p[1]), z=float(p[2]))
 
 
+def _points(array: np.ndarray) -> list[Point]:
+    """(N, 3) metres -> N Points (through tolist, a third faster than one numpy float at a time)."""
+    return [Point(x=x, y=y, z=z) for x, y, z in np.asarray(array, dtype=np.float64).tolist()]
+
+
 def _marker(header: Any, query: int, kind: str, marker_type: int, lifetime_s: float) -> Marker:
     m = Marker()
     m.header = header
@@ -64,7 +69,7 @@ def answer_to_markers(answer: FrameAnswer, header: Any, lifetime_s: float) -> Ma
         points = _marker(header, k, "points", Marker.POINTS, lifetime_s)
         points.scale.x = points.scale.y = POINT_SIZE_M
         step = max(1, len(it.points_m) // MARKER_POINTS)
-        points.points = [_point(p) for p in it.points_m[::step]]
+        points.points = _points(it.points_m[::step])
         markers.append(points)
         anchor = it.points_m.mean(axis=0)
         if it.grasp is not None and it.grasp.point_m is not None:
@@ -86,7 +91,7 @@ def answer_to_markers(answer: FrameAnswer, header: Any, lifetime_s: float) -> Ma
         if it.motion is not None:
             path = _marker(header, k, "path", Marker.LINE_STRIP, lifetime_s)
             path.scale.x = 0.01
-            path.points = [_point(p) for p in it.motion.grasp_path_m]
+            path.points = _points(it.motion.grasp_path_m)
             markers.append(path)
         label = _marker(header, k, "label", Marker.TEXT_VIEW_FACING, lifetime_s)
         label.pose.position = _point(np.asarray(anchor) + np.array([0.0, -0.08, 0.0]))

@@ -535,12 +535,12 @@ class InteractionNode(LifecycleNode):
             self._send("depth_relative", image.array_to_image(prior.metres, "32FC1", header, Image))
         if "affordance" in listeners:
             self._send("affordance", image.array_to_image(answer.affordance, "32FC1", header, Image))
+        drawing = "overlay" in listeners or "overlay_compressed" in listeners
+        heated = heat_overlay(rgb, answer.affordance) if drawing or "affordance_color" in listeners else None
         if "affordance_color" in listeners:
-            self._send(
-                "affordance_color", image.array_to_image(heat_overlay(rgb, answer.affordance), "bgr8", header, Image)
-            )
-        if "overlay" in listeners or "overlay_compressed" in listeners:
-            drawn = draw_overlay(rgb, answer.results, heat=answer.affordance, labels=answer.labels)
+            self._send("affordance_color", image.array_to_image(heated, "bgr8", header, Image))
+        if drawing:
+            drawn = draw_overlay(rgb, answer.results, labels=answer.labels, heated=heated)
             if "overlay_compressed" in listeners:
                 quality = int(self._live("overlay_jpeg_quality"))
                 self._send(

@@ -18,7 +18,7 @@ from msg_adapters.messages import make_message
 from nodes import parameters
 from threedoi_ros.geometry import lift_interaction
 from threedoi_ros.inference.frame import FrameAnswer, Lifted, answer_frame
-from threedoi_ros.render.overlay import label_image
+from threedoi_ros.render.overlay import draw_overlay, heat_overlay, label_image, query_color
 
 import geometry_scenes as scenes
 from conftest import REPO
@@ -167,6 +167,26 @@ def test_label_image_resolves_overlaps_by_logit(answered):
     )  # a tie: the first query wins
     with pytest.raises(ValueError, match="at least one query"):
         label_image([])
+
+
+def test_overlay_tints_each_query_mask_and_reuses_a_heated_canvas(answered, photos):
+    """Inside query k's label the overlay is 0.55 heat overlay + 0.45 query k's colour, outside it
+    the heat overlay, except under the drawn boxes, markers and axes; a caller's `heated` canvas
+    gives the same picture and is left as it was."""
+    rgb = photos["AR_0Mi_dDnmF2Y_6_2610_15.jpg"]
+    heated = heat_overlay(rgb, answered.affordance)
+    kept = heated.copy()
+    drawn = draw_overlay(rgb, answered.results, legend=False, heat=answered.affordance, labels=answered.labels)
+    np.testing.assert_array_equal(drawn, draw_overlay(rgb, answered.results, legend=False, heated=heated))
+    np.testing.assert_array_equal(heated, kept)
+    np.testing.assert_array_equal(draw_overlay(rgb, [], legend=False, heat=answered.affordance), heated)
+    expected = heated.astype(np.float32)
+    for k in range(1, len(answered.results) + 1):
+        inside = answered.labels == k
+        assert inside.any()
+        expected[inside] = np.round(0.55 * expected[inside] + 0.45 * np.array(query_color(k - 1), np.float32))
+    agrees = np.all(np.abs(drawn.astype(np.float32) - expected) <= 1, axis=2)
+    assert agrees.mean() > 0.97  # the drawings cover the rest
 
 
 def test_interactions_json_document(answered):

@@ -9,7 +9,6 @@ from collections.abc import Sequence
 
 import cv2
 import numpy as np
-import torch
 
 from ..inference.postprocess import resize_maps
 from ..inference.results import QueryResult
@@ -58,10 +57,16 @@ def label_image(results: Sequence[QueryResult]) -> np.ndarray:
         raise ValueError(f"queries: at most {MAX_LABELS} fit a mono8 label image, got {len(results)}")
     if not results:
         raise ValueError("queries: a label image needs at least one query")
-    # torch's maximum over the stacked logits gives the value and the first index reaching it in
-    # one pass (numpy needs an argmax, then a gather)
-    best, index = torch.stack([torch.from_numpy(r.mask_logits) for r in results]).max(dim=0)
-    return torch.where(best > 0, index + 1, 0).to(torch.uint8).numpy()
+    # OpenCV's compare, max and masked copy keep this to a few passes over the image, with no
+    # (N, H, W) stack; a tie keeps the earlier query, as an argmax would
+    best = np.array(results[0].mask_logits, dtype=np.float32)
+    labels = np.ones(best.shape, dtype=np.uint8)
+    for k, r in enumerate(results[1:], start=2):
+        logits = np.asarray(r.mask_logits, dtype=np.float32)
+        labels = cv2.copyTo(np.full_like(labels, k), cv2.compare(logits, best, cv2.CMP_GT), labels)
+        cv2.max(best, logits, dst=best)
+    labels = cv2.copyTo(np.zeros_like(labels), cv2.compare(best, 0.0, cv2.CMP_LE), labels)
+    return labels
 
 
 def heat_overlay(rgb: np.ndarray, heat: np.ndarray) -> np.ndarray:
@@ -79,18 +84,26 @@ def draw_overlay(
     legend: bool = True,
     heat: np.ndarray | None = None,
     labels: np.ndarray | None = None,
+    heated: np.ndarray | None = None,
 ) -> np.ndarray:
     """BGR uint8 image of the input's size with every query's answer drawn on it.
 
-    `heat` (affordance at input resolution) and `labels` (`label_image`) if the caller has them.
+    `heat` (affordance at input resolution), `labels` (`label_image`) and `heated` (`heat_overlay`
+    of the photo, left unchanged) if the caller has them.
     """
     height, width = rgb.shape[:2]
     thickness = max(1, round(min(height, width) / 300))
-    out = heat_overlay(rgb, affordance_at_input(results, (height, width)) if heat is None else heat)
+    if heated is not None:
+        out = heated.copy()
+    else:
+        out = heat_overlay(rgb, affordance_at_input(results, (height, width)) if heat is None else heat)
     if results:
         labels = label_image(results) if labels is None else labels
-        tint = np.array([(0, 0, 0), *(query_color(i) for i in range(len(results)))], dtype=np.uint8)[labels]
-        np.copyto(out, cv2.addWeighted(out, 0.55, tint, 0.45, 0), where=(labels > 0)[..., None])
+        colors = np.zeros((256, 1, 3), dtype=np.uint8)
+        for i in range(len(results)):
+            colors[i + 1, 0] = query_color(i)
+        tint = cv2.applyColorMap(labels, colors)
+        out = cv2.copyTo(cv2.addWeighted(out, 0.55, tint, 0.45, 0), labels, out)  # where any query's mask is
     for i, r in enumerate(results):
         color = query_color(i)
         x0, y0, x1, y1 = (int(round(v)) for v in r.box)
