@@ -10,14 +10,17 @@
    predict for the 5 points, as the node does for every new frame), one run before each of the
    node's frames while the node is idle: on a shared machine whose load drifts, both see the same.
    The node also reports its own inference time per answer (diagnostics "inference p50 s": encoding,
-   prediction and lifting of the very same frames), so what the node adds is read twice: against
-   predict in this process, and against the node's own inference, which no load drift separates.
+   prediction and lifting of the very same frames), so what the node adds is read three ways:
+   against predict's p50, as the median of each frame's node-minus-predict (the frame and the
+   predict run just before it see about the same load), and against the node's own inference.
+   Before its frames, the idle node's CPU use over 3 s (an executor woken often costs inference).
 3. With --seconds S, also a 30 Hz image stream for S seconds with every output subscribed: the
    node's CPU use, memory, and how many frames it answered and dropped.
 
-Run after scripts/setup (it builds install/). The node and the probe inherit the environment, so a
-Fast DDS profile exported beforehand (FASTRTPS_DEFAULT_PROFILES_FILE=threedoi_ros/config/fastdds_v2.xml
-for Jazzy) applies to both; the table says which.
+Run after scripts/setup (it builds install/). The node chooses its Fast DDS profile itself (the
+shipped one unless the environment names one; THREEDOI_FASTDDS_PROFILE=off keeps Fast DDS's
+defaults) and the output prints its choice (diagnostics "middleware"); the probe inherits the
+environment as it is.
 Usage: .venv/bin/python scripts/measure_node.py [--device cpu] [--checkpoint synthetic:vit_b] [--frames 10]
        [--seconds 0]
 """
@@ -172,6 +175,9 @@ def measure_node(
     try:
         if not spin_until(probe.ready, 180):
             raise RuntimeError(f"node did not come up:\n{node.output()[-3000:]}")
+        cpu_start, wall_start = _cpu_seconds(node.pid), time.monotonic()
+        probe.harness.spin_for(3.0)
+        idle_cpu = 100 * (_cpu_seconds(node.pid) - cpu_start) / (time.monotonic() - wall_start)
         query = PolygonStamped(header=_header(0))
         query.polygon.points = [Point32(x=float(x), y=float(y)) for x, y in POINTS]
         probe.queries.publish(query)
@@ -182,7 +188,8 @@ def measure_node(
             msg = array_to_image(rgb, "rgb8", _header(sec), Image)
             start = time.monotonic()
             probe.images.publish(msg)
-            if not spin_until(lambda: probe.complete(sec), 300):
+            # only the outputs' callbacks complete a frame: a long step keeps this process idle meanwhile
+            if not spin_until(lambda: probe.complete(sec), 300, step_s=1.0):
                 raise RuntimeError(f"frame {sec} not answered:\n{node.output()[-3000:]}")
             if i:
                 latencies.append(max(probe.arrivals[sec].values()) - start)
@@ -195,7 +202,10 @@ def measure_node(
             "what": f"node, {label}",
             "precision": probe.values().get("precision", precision),
             **_percentiles(latencies),
+            "paired": statistics.median(node_s - predict_s for node_s, predict_s in zip(latencies, predicts)),
             "inference_p50": float(probe.values()["inference p50 s"]),
+            "idle_cpu": idle_cpu,
+            "middleware": probe.values().get("middleware", "?"),
         }
         if seconds > 0:
             row.update(_stream(probe, node, rgb, seconds))
@@ -285,15 +295,12 @@ def main() -> int:
             **_percentiles(predicts),
         }
         rows += [baseline, row | {"overhead": row["p50"] - baseline["p50"]}]
-    profile = (
-        os.environ.get("FASTRTPS_DEFAULT_PROFILES_FILE")
-        or os.environ.get("FASTDDS_DEFAULT_PROFILES_FILE")
-        or "none (Fast DDS defaults)"
-    )
     print(
         f"machine: {cpu_model()}, {os.cpu_count()} cores; checkpoint {args.checkpoint}; image 1280x720 rgb8, "
-        f"{len(POINTS)} tracked queries, "
-        f"reliable QoS, one DDS domain on one host; Fast DDS profile: {profile}; {args.frames} frames each"
+        f"{len(POINTS)} tracked queries, reliable QoS, one DDS domain on one host; {args.frames} frames each\n"
+        f"node's middleware: {all_row['middleware']}\n"
+        f"idle node CPU (3 s before its frames): {few_row['idle_cpu']:.1f} % and {all_row['idle_cpu']:.1f} % "
+        "of one core"
     )
     header = [
         "",
@@ -303,6 +310,7 @@ def main() -> int:
         "max s",
         "p95 / p50",
         "p50 - predict p50 s",
+        "p50 of (node - predict) per frame s",
         "node's own inference p50 s",
         "p50 - own inference p50 s",
     ]
@@ -315,6 +323,7 @@ def main() -> int:
             f"{r['max']:.3f}",
             f"{r['p95'] / r['p50']:.2f}",
             f"{r['overhead']:+.3f}" if "overhead" in r else "",
+            f"{r['paired']:+.3f}" if "paired" in r else "",
             f"{r['inference_p50']:.3f}" if "inference_p50" in r else "",
             f"{r['p50'] - r['inference_p50']:+.3f}" if "inference_p50" in r else "",
         ]

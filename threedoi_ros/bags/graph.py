@@ -25,7 +25,7 @@ from rosbags.interfaces import Qos, QosDurability, QosHistory, QosLiveliness, Qo
 
 from .topics import QosSpec
 
-SPIN_S = 0.02  # longest wait of one spin step: the harness reacts to answers within this
+SPIN_S = 0.02  # longest wait of one spin step: a condition no callback changes is rechecked this often
 
 
 def message_type(msgtype: str) -> type:
@@ -83,14 +83,19 @@ class Harness:
         self.executor.add_node(self.node)
         self.domain_id = self.context.get_domain_id()
 
-    def spin_until(self, condition: Callable[[], bool], timeout_s: float) -> bool:
-        """Process callbacks until `condition()` holds (True) or `timeout_s` passes (False)."""
+    def spin_until(self, condition: Callable[[], bool], timeout_s: float, step_s: float = SPIN_S) -> bool:
+        """Process callbacks until `condition()` holds (True) or `timeout_s` passes (False).
+
+        `condition` is rechecked after each callback and at least every `step_s`; a condition that
+        only callbacks change can take a long step, so the waiting process stays off the CPU (each
+        empty wake-up costs about 1 ms of Python).
+        """
         deadline = time.monotonic() + timeout_s
         while not condition():
             remaining = deadline - time.monotonic()
             if remaining <= 0:
                 return False
-            self.executor.spin_once(timeout_sec=min(SPIN_S, remaining))
+            self.executor.spin_once(timeout_sec=min(step_s, remaining))
         return True
 
     def spin_for(self, seconds: float) -> None:

@@ -23,7 +23,7 @@ POINT_SIZE_M = 0.01
 GRASP_DIAMETER_M = 0.04
 ARROW_LENGTH_M = 0.25
 TEXT_HEIGHT_M = 0.05
-MARKER_POINTS = 800  # part points drawn per query: enough to see the part, cheap to send
+MARKER_POINTS = 400  # part points drawn per query: enough to see the part, cheap to build and send
 
 
 def _duration(seconds: float) -> Duration:

@@ -29,10 +29,12 @@ import threading
 import time
 import traceback
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 import rclpy
+from ament_index_python.packages import PackageNotFoundError, get_package_share_directory
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import Point, PointStamped, PolygonStamped
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
@@ -53,7 +55,7 @@ from threedoi_ros.inference.predictor import Predictor
 from threedoi_ros.inference.preprocess import DEFAULT_LIMITS, InputLimits
 from threedoi_ros.render.overlay import draw_overlay, heat_overlay
 
-from . import parameters
+from . import fastdds_profile, parameters
 from .frames import Frame, PendingQueries, PendingQuery, StampCache
 from .stats import NodeStats
 from .worker import InferenceWorker, Job
@@ -62,6 +64,7 @@ DEPENDENT_OUTPUTS = {"depth": ("depth_camera_info",)}  # published with an outpu
 THROTTLE_S = 2.0  # the same warning at most this often
 SHUTDOWN_WAIT_S = 1.0  # how long a signalled process waits for the inference in progress
 WAIT_SLICE_S = 0.1  # a service call rechecks shutdown this often while it waits for its answer
+EXPIRY_CHECK_S = 0.05  # how often waiting stamped queries are checked for their timeout
 
 # Output name (parameters.OUTPUTS, plus the camera info that goes with ~/depth/image) -> message type.
 OUTPUT_TYPES: dict[str, type] = {
@@ -117,9 +120,11 @@ class InteractionNode(LifecycleNode):
         self._service: Any = None
         self._service_group = MutuallyExclusiveCallbackGroup()  # one request at a time, beside the topics
         self._housekeeping: list[Any] = []
+        self._expiry: Any = None  # the timer that expires waiting queries (running only while some wait)
         self.configure_error: str | None = None
         self._warn_lock = threading.Lock()  # guards _warned only (a leaf lock)
         self._warned: dict[str, float] = {}
+        self.middleware = "as the environment sets it"  # main() says which Fast DDS profile it chose
 
     # ------------------------------------------------------------------ lifecycle
 
@@ -174,10 +179,11 @@ class InteractionNode(LifecycleNode):
         self._service = self.create_service(
             QueryInteractions, "~/query", self._on_request, callback_group=self._service_group
         )
-        self._housekeeping = [
-            self.create_timer(0.05, self._expire_queries),
-            self.create_timer(float(s["diagnostics_period"]), self._report),
-        ]
+        # The expiry timer runs only while stamped queries wait for their images: an executor
+        # woken 20 times a second costs an idle node 7 % of a core, taken from inference.
+        self._expiry = self.create_timer(EXPIRY_CHECK_S, self._expire_queries)
+        self._expiry.cancel()
+        self._housekeeping = [self._expiry, self.create_timer(float(s["diagnostics_period"]), self._report)]
         self.get_logger().info(
             f"active: {'compressed ' if s['image_transport'] == 'compressed' else ''}images with "
             f"{s['image_reliability']} QoS; "
@@ -192,7 +198,7 @@ class InteractionNode(LifecycleNode):
             self.destroy_timer(timer)
         if self._service is not None:
             self.destroy_service(self._service)
-        self._inputs, self._housekeeping, self._service = [], [], None
+        self._inputs, self._housekeeping, self._service, self._expiry = [], [], None, None
         return super().on_deactivate(state)
 
     def on_cleanup(self, state: LifecycleState) -> TransitionCallbackReturn:
@@ -337,6 +343,8 @@ class InteractionNode(LifecycleNode):
                     PendingQuery(query.points, query.stamp, received + float(self._live("query_timeout")), received)
                 )
                 parked = True
+        if parked and self._expiry is not None and self._expiry.is_canceled():
+            self._expiry.reset()  # only if stopped: restarting a running timer would postpone its check
         if dropped is not None:  # warned only now: _warn must never run under _lock
             self._warn(
                 topic,
@@ -351,8 +359,12 @@ class InteractionNode(LifecycleNode):
         self._submit(frame, query.points, tracking=False, received=received, topic=topic)
 
     def _expire_queries(self) -> None:
+        """Runs (in the default group, like `_on_query`, which restarts it) while queries wait."""
         with self._lock:
             expired = self._pending.take_expired(time.monotonic())
+            waiting = len(self._pending)
+        if not waiting and self._expiry is not None:
+            self._expiry.cancel()
         for q in expired:
             self._warn(
                 "query",
@@ -588,6 +600,7 @@ class InteractionNode(LifecycleNode):
             "inference p95 s": "n/a" if i95 is None else f"{i95:.3f}",
             "device": str(predictor.device),
             "precision": predictor.precision,
+            "middleware": self.middleware,
         }
         ok = c.jobs_failed == 0
         self._outputs["diagnostics"].publish(
@@ -603,16 +616,28 @@ class InteractionNode(LifecycleNode):
         self.get_logger().info(", ".join(f"{k} {v}" for k, v in values.items()))
 
 
+def _installed_config() -> Path | None:
+    try:
+        return Path(get_package_share_directory("threedoi_ros")) / "config"
+    except PackageNotFoundError:
+        return None
+
+
 def main(args: list[str] | None = None) -> int:
     """Run the node until SIGINT or SIGTERM (rclpy turns both into a context shutdown).
 
+    Before `rclpy.init` the process's Fast DDS profile is chosen (`fastdds_profile`: the shipped
+    100 ms heartbeat unless the deployment configured Fast DDS); the log says which.
     The executor runs on this thread with a second thread for the service group. On shutdown the
     worker gets SHUTDOWN_WAIT_S to finish its job; if it is still inside an inference then, the
     process ends at once with os._exit (after the node and the context are torn down), rather than
     let the interpreter finalise under a running torch computation.
     """
+    middleware = fastdds_profile.choose_profile(os.environ, _installed_config(), Path.cwd())
     rclpy.init(args=args)
     node = InteractionNode()
+    node.middleware = middleware
+    node.get_logger().info(middleware)
     executor = MultiThreadedExecutor(num_threads=2)
     code = 0
     try:

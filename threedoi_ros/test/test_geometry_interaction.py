@@ -260,6 +260,32 @@ def test_invalid_pixels_are_left_out_not_used():
     assert angle_deg(result.plane.normal, part.normal) < 0.2
 
 
+def test_a_large_part_is_read_on_a_grid_and_gives_the_plane_of_every_pixel():
+    part = door()
+    area = int(part.mask.sum())
+    stride = math.isqrt(area // (2 * LiftSettings().max_points))
+    assert stride >= 2  # the door is large enough to be read on a grid
+    grid = lift_door(part)
+    every = lift_door(part, settings=LiftSettings(max_points=area))  # stride 1: all pixels
+    assert len(grid.points_m) == LiftSettings().max_points and len(every.points_m) == area
+    columns, rows = grid.pixels.astype(int).T
+    assert (grid.pixels % stride == 0).all() and part.mask[rows, columns].all()
+    assert angle_deg(grid.plane.normal, every.plane.normal) < 0.05
+    assert grid.plane.distance_m == pytest.approx(every.plane.distance_m, abs=1e-3)
+    assert distance_to_line(every.axis.point_m, grid.axis.point_m, grid.axis.direction) < 1e-3
+
+
+def test_a_part_whose_valid_depth_misses_the_grid_is_read_pixel_by_pixel():
+    part = door()
+    stride = math.isqrt(int(part.mask.sum()) // (2 * LiftSettings().max_points))
+    ys, xs = np.indices(part.mask.shape)
+    depth = np.where((ys % stride == 1) & (xs % stride == 1), part.depth_m, np.nan)  # none on the grid
+    result = lift_door(with_depth(part, depth))
+    assert result.complete and len(result.points_m) >= LiftSettings().min_points
+    assert (result.pixels % stride == 1).all()
+    assert angle_deg(result.plane.normal, part.normal) < 0.2
+
+
 def test_too_few_pixels():
     part = door()
     small = np.zeros_like(part.mask)

@@ -34,6 +34,7 @@ from ros_helpers import (
     FRAME,
     JSON,
     OUT,
+    WORKSPACE,
     Client,
     answered,
     diagnostic,
@@ -142,6 +143,11 @@ def test_a_click_is_answered_on_every_output_topic():
         assert query["movable"]["label"] == one.movable.label and query["mask_area"] == one.mask_area
         assert doc["latency_s"] == round(typed.latency_s, 4)  # the two are made from the same answer
 
+        # no profile in the environment: the node ran with the shipped one, and Fast DDS parsed it
+        shipped = WORKSPACE / "install" / "threedoi_ros" / "share" / "threedoi_ros" / "config" / "fastdds_v2.xml"
+        assert diagnostics_values(client)["middleware"].startswith(f"Fast DDS profile {shipped} "), node.output()
+        assert "XMLPARSER" not in node.output()
+
 
 def test_stamped_queries_find_their_image():
     with running_node(query_timeout=1.0) as (node, client):
@@ -172,6 +178,9 @@ def test_stamped_queries_find_their_image():
         second = answered(client, 2)[1]
         assert second["stamp"]["sec"] == 3 and second["queries"][0]["point"] == [50.0, 60.0]
         assert node.wait_for_output("no image with stamp 99.000000000 arrived within 1.0 s", 10), node.output()
+        # the expiry check stopped once nothing waited; the next waiting query starts it again
+        points.publish(PointStamped(header=header(98), point=Point(x=5.0, y=6.0)))
+        assert node.wait_for_output("no image with stamp 98.000000000 arrived within 1.0 s", 10), node.output()
 
         points.publish(PointStamped(header=Header(frame_id=FRAME), point=Point(x=7.0, y=8.0)))  # zero stamp: latest
         third = answered(client, 3)[2]
@@ -671,7 +680,10 @@ def test_a_namespaced_node_reads_its_params_file_and_names_its_diagnostics(tmp_p
     remaps = {name: f"/cam/{name}" for name in parameters.INPUT_TOPICS if name != "image/compressed"} | {
         "__ns": "/robot"
     }
-    node = NodeProcess({}, remaps, env=install_env() | {"ROS_DOMAIN_ID": str(domain)}, params_file=str(params_file))
+    own_profile = tmp_path / "site_profile.xml"  # a deployment's own Fast DDS profile is kept
+    own_profile.write_text((REPO / "config" / "fastdds_v2.xml").read_text())
+    env = install_env() | {"ROS_DOMAIN_ID": str(domain), "FASTRTPS_DEFAULT_PROFILES_FILE": str(own_profile)}
+    node = NodeProcess({}, remaps, env=env, params_file=str(params_file))
     client = Client(domain)
     try:
         statuses = client.collect(DiagnosticArray, "/diagnostics")
@@ -680,6 +692,8 @@ def test_a_namespaced_node_reads_its_params_file_and_names_its_diagnostics(tmp_p
         clicks = client.publisher(Point, "/cam/query_point")
         assert client.spin_until(lambda: images.get_subscription_count() > 0 and bool(statuses), 60), node.output()
         assert statuses[-1].status[0].name == "/robot/interaction_node: 3DOI inference"
+        middleware = {kv.key: kv.value for kv in statuses[-1].status[0].values}["middleware"]
+        assert middleware == f"Fast DDS profile of the deployment (FASTRTPS_DEFAULT_PROFILES_FILE={own_profile})"
         for name in parameters.INPUT_TOPICS:
             if name != "image/compressed":
                 assert [i.node_namespace for i in client.harness.subscriptions_info(f"/cam/{name}")] == ["/robot"], name

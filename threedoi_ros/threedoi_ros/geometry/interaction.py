@@ -190,21 +190,34 @@ def _part_points(
     """(P, 2) pixels and (P, 3) metres of the mask pixels with valid depth, evenly subsampled; or why none.
 
     Works on whole-image masks (NaN fails both comparisons), so only the kept pixels are indexed.
+    A part of over 8 x `max_points` pixels is first read on a grid of every `stride`-th row and
+    column (still at least 2 x `max_points` candidates), a quarter or less of the pixels to scan.
     """
     none = np.zeros((0, 2)), np.zeros((0, 3))
     area = int(np.count_nonzero(mask))
     if area == 0:
         return *none, "empty mask: no part to lift"
-    valid = np.flatnonzero(mask & (depth_m > 0) & (depth_m < np.inf))
+    stride = max(1, math.isqrt(area // (2 * settings.max_points)))
+    valid, columns = _valid_pixels(mask, depth_m, stride)
+    if valid.size < settings.min_points and stride > 1:  # too few on the grid: count every pixel
+        stride = 1
+        valid, columns = _valid_pixels(mask, depth_m, stride)
     if valid.size < settings.min_points:
         return *none, f"only {valid.size} of the mask's {area} pixels have valid depth (need {settings.min_points})"
     keep = valid[np.linspace(0, valid.size - 1, min(valid.size, settings.max_points)).astype(np.int64)]
-    ys, xs = np.divmod(keep, mask.shape[1])
+    ys, xs = np.divmod(keep, columns)
+    ys, xs = ys * stride, xs * stride
     pixels = np.stack([xs, ys], axis=1).astype(np.float64)
-    points = intrinsics.back_project(pixels, depth_m.reshape(-1)[keep])
+    points = intrinsics.back_project(pixels, depth_m[ys, xs])
     if _minor_spread_px(pixels) < settings.min_mask_width_px:
         return pixels, points, "degenerate mask: its pixels are (nearly) collinear, so no surface is determined"
     return pixels, points, None
+
+
+def _valid_pixels(mask: np.ndarray, depth_m: np.ndarray, stride: int) -> tuple[np.ndarray, int]:
+    """Flat indices into the `stride` grid of the mask pixels with valid depth, and the grid's width."""
+    grid_mask, grid_depth = mask[::stride, ::stride], depth_m[::stride, ::stride]
+    return np.flatnonzero(grid_mask & (grid_depth > 0) & (grid_depth < np.inf)), grid_mask.shape[1]
 
 
 def lift_axis(
