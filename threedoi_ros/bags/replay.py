@@ -26,6 +26,9 @@ from .inputs import InputBag, InputFrame, Stamp
 RATES = ("fast", "realtime")
 REPLAY_SCHEMA = "threedoi_ros/replay"
 REPLAY_VERSION = 1
+# Waits for answers recheck the node's health this often; answers themselves end a wait at once.
+# Longer than the harness' default step so the replaying process stays off the node's CPU.
+WAIT_STEP_S = 0.25
 
 
 @dataclass(frozen=True)
@@ -112,7 +115,9 @@ def replay(
                 first_log_ns = message.log_time_ns
             if rate == "realtime":
                 due = started + (message.log_time_ns - first_log_ns) / 1e9
-                harness.spin_until(lambda: failed() or time.monotonic() >= due, max(0.0, due - time.monotonic()))
+                harness.spin_until(
+                    lambda: failed() or time.monotonic() >= due, max(0.0, due - time.monotonic()), WAIT_STEP_S
+                )
             if failed():
                 break
             publishers[message.topic].publish(message.data)
@@ -120,10 +125,12 @@ def replay(
             if not unsent[stamp] and stamp not in sent:
                 sent[stamp] = time.monotonic()
                 if rate == "fast":
-                    harness.spin_until(lambda: stamp in answers or failed(), timeout_s)
+                    harness.spin_until(lambda: stamp in answers or failed(), timeout_s, WAIT_STEP_S)
     last_sent = max(sent.values(), default=time.monotonic())
     harness.spin_until(
-        lambda: failed() or all(s in answers for s in sent), max(0.0, last_sent + timeout_s - time.monotonic())
+        lambda: failed() or all(s in answers for s in sent),
+        max(0.0, last_sent + timeout_s - time.monotonic()),
+        WAIT_STEP_S,
     )
     return ReplayLog(tuple(_entry(f, sent.get(f.stamp), answers.get(f.stamp)) for f in frames), stopped)
 
